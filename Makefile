@@ -1,0 +1,47 @@
+# AMBF++ — everything the project needs is installed from here.
+#   make setup   Debian packages (if missing) + .venv + pip install -e '.[dev]'  (idempotent)
+#   make test    the test suite
+#   make demo    the sample evaluation, report under out/demo/
+#   make bench   benchmarks; they print figures, nothing is asserted
+SHELL := /bin/bash
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+# Debian 12 packages of ../shared/STACK.md: rospy without catkin, OSMesa, libusb for open3d.
+APT_PACKAGES := python3-venv python3-rospy python3-rosmaster python3-roslaunch \
+  python3-rosbag python3-message-filters python3-genpy python3-genmsg python3-std-msgs \
+  python3-geometry-msgs python3-sensor-msgs python3-rostopic ros-std-msgs \
+  ros-geometry-msgs ros-sensor-msgs libosmesa6 libusb-1.0-0
+
+.PHONY: setup apt test demo bench clean
+
+setup: apt $(STAMP)
+
+apt:
+	@missing=$$(for p in $(APT_PACKAGES); do \
+	    dpkg-query -W -f='$${Status}\n' $$p 2>/dev/null | grep -q 'install ok installed' || echo $$p; \
+	  done); \
+	if [ -n "$$missing" ]; then \
+	  echo "apt: installing $$missing"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
+	fi
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || /usr/bin/python3 -m venv --system-site-packages $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check -e '.[dev]'
+	@touch $(STAMP)
+
+test: setup
+	MPLBACKEND=Agg $(PY) -m pytest -q
+
+demo: setup
+	MPLBACKEND=Agg $(VENV)/bin/ambfpp demo --out out/demo
+
+bench: setup
+	$(PY) bench/registration.py
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .hypothesis

@@ -1,0 +1,23 @@
+"""Exceptions of the toolkit. Every error a user can cause derives from AmbfppError,
+so the CLI reports it as one line instead of a traceback."""
+
+
+class AmbfppError(ValueError):
+    """Base class of errors caused by input (files, arguments, geometry)."""
+
+
+class GeometryError(AmbfppError):
+    """A rotation, quaternion or transform that is not what it claims to be."""
+
+
+class FileFormatError(AmbfppError):
+    """A file that does not follow its documented format; the message names the file and line."""
+
+    def __init__(self, path, line, message):
+        self.path, self.line = str(path), line
+        where = f"{path}:{line}" if line is not None else f"{path}"
+        super().__init__(f"{where}: {message}")
+
+
+class RegistrationError(AmbfppError):
+    """Point sets that cannot be registered (too few, degenerate, NaN, mismatched)."""

@@ -1,0 +1,261 @@
+"""Paired point-set registration: find T with dst ≈ T(src).
+
+Every function takes ``src`` and ``dst`` (N, 3) in metres and optional per-point ``weights``
+(N,), and returns a :class:`RegistrationResult` whose ``matrix`` is ``T_dst_src``.
+Degenerate input raises :class:`RegistrationError` saying why.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import geometry
+from ..errors import RegistrationError
+from ..io import TransformRecord
+
+#: relative singular value below which a point set counts as collinear / coplanar
+DEGENERACY_TOL = 1e-9
+
+
+@dataclass
+class AffineDecomposition:
+    """Affine 3×3 block M, described two ways.
+
+    ``rotation``: nearest rotation to M (polar decomposition), used for projection to rigid.
+    ``scales`` and ``shear`` (xy, xz, yz): from M = Q·diag(scales)·S with S unit upper
+    triangular (QR; Spencer Thomas, "Decomposing a matrix into simple transformations",
+    Graphics Gems II, 1991). ``principal_scales``: singular values of M, largest first.
+    """
+
+    rotation: np.ndarray
+    scales: np.ndarray
+    shear: np.ndarray
+    principal_scales: np.ndarray
+
+
+@dataclass
+class RegistrationResult:
+    """Result of a point registration.
+
+    matrix: T_dst_src (4×4); method; transform_type ('rigid', 'similarity', 'affine');
+    residuals: dst − T(src) per point (N, 3) in metres; distances: their norms (N,);
+    fre_rms: weighted RMS of distances (m); weights (N,); scale (similarity, else 1);
+    decomposition (affine only); condition: condition number of the centred source points.
+    """
+
+    matrix: np.ndarray
+    method: str
+    transform_type: str
+    residuals: np.ndarray
+    weights: np.ndarray
+    src_centroid: np.ndarray
+    dst_centroid: np.ndarray
+    condition: float
+    scale: float = 1.0
+    decomposition: AffineDecomposition = None
+    distances: np.ndarray = field(init=False)
+    fre_rms: float = field(init=False)
+
+    def __post_init__(self):
+        self.distances = np.linalg.norm(self.residuals, axis=1)
+        self.fre_rms = float(np.sqrt(np.sum(self.weights * self.distances ** 2) / np.sum(self.weights)))
+
+    @property
+    def n_points(self):
+        return len(self.residuals)
+
+    def apply(self, points):
+        """Map points (..., 3) from the source frame to the destination frame."""
+        return geometry.transform_points(self.matrix, points)
+
+    def to_rigid(self):
+        """Project to the nearest rigid transform: M → its nearest rotation R, and the
+        translation that keeps the weighted source centroid on the destination centroid."""
+        R = geometry.nearest_rotation(self.matrix[:3, :3])
+        return geometry.make_transform(R, self.dst_centroid - R @ self.src_centroid)
+
+    def to_record(self, parent="dst", child="src"):
+        extra = {}
+        if self.decomposition is not None:
+            d = self.decomposition
+            extra["decomposition"] = {"scales": d.scales.tolist(), "shear_xy_xz_yz": d.shear.tolist(),
+                                      "principal_scales": d.principal_scales.tolist()}
+        if self.transform_type == "similarity":
+            extra["scale"] = self.scale
+        return TransformRecord(
+            matrix=self.matrix, parent=parent, child=child, method=self.method, n_samples=self.n_points,
+            transform_type=self.transform_type,
+            residuals={"fre_rms_m": self.fre_rms, "fre_max_m": float(self.distances.max()),
+                       "fre_mean_m": float(self.distances.mean())},
+            extra=extra)
+
+
+def _prepare(src, dst, weights, min_points, method):
+    """Check inputs; return float arrays, weights and the weighted centroids."""
+    try:
+        a = np.asarray(src, dtype=np.float64)
+        b = np.asarray(dst, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise RegistrationError(f"{method}: points must be numeric (N, 3) arrays") from None
+    if a.ndim != 2 or a.shape[1] != 3 or b.ndim != 2 or b.shape[1] != 3:
+        raise RegistrationError(f"{method}: points must be (N, 3) arrays, got src {a.shape} and dst {b.shape}")
+    if a.shape != b.shape:
+        raise RegistrationError(f"{method}: src and dst differ in length ({len(a)} vs {len(b)} points)")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        rows = np.flatnonzero(~(np.isfinite(a).all(1) & np.isfinite(b).all(1)))
+        raise RegistrationError(f"{method}: NaN or infinity in point(s) {rows[:10].tolist()}")
+    if weights is None:
+        w = np.ones(len(a))
+    else:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (len(a),) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise RegistrationError(f"{method}: weights must be {len(a)} finite non-negative numbers")
+    n_used = int(np.count_nonzero(w))
+    if n_used < min_points:
+        raise RegistrationError(f"{method}: needs at least {min_points} points with non-zero weight, got {n_used}")
+    ca = w @ a / w.sum()
+    cb = w @ b / w.sum()
+    return a, b, w, ca, cb
+
+
+def _spread(centred, w):
+    """Singular values of the weighted centred points, largest first."""
+    return np.linalg.svd(np.sqrt(w)[:, None] * centred, compute_uv=False)
+
+
+def _check_rank(centred, w, need, method, which):
+    """Raise unless the centred points span ``need`` dimensions; return their condition number."""
+    s = _spread(centred, w)
+    rank = int(np.sum(s > DEGENERACY_TOL * s[0])) if s[0] > 0 else 0
+    if rank < need:
+        shape = ("all at one location", "collinear", "coplanar")[rank]
+        raise RegistrationError(f"{method}: {which} points are {shape}; the transform is not determined "
+                                f"(singular values {np.array2string(s, precision=3)})")
+    return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
+
+
+def _result(M, t, a, b, w, ca, cb, method, ttype, cond, **kw):
+    T = np.eye(4)
+    T[:3, :3] = M
+    T[:3, 3] = t
+    return RegistrationResult(matrix=T, method=method, transform_type=ttype, residuals=b - (a @ M.T + t),
+                              weights=w, src_centroid=ca, dst_centroid=cb, condition=cond, **kw)
+
+
+def register_affine(src, dst, weights=None):
+    """Least-squares affine map (12 parameters), Cashbaugh and Kitts.
+
+    Minimises Σ wᵢ ‖b̃ᵢ − T ãᵢ‖² over homogeneous points ã = [a; 1], whose normal equations give
+    T = (Σ wᵢ b̃ᵢ ãᵢᵀ)(Σ wᵢ ãᵢ ãᵢᵀ)⁻¹. Solved without forming them: centring at the weighted
+    centroids separates the translation (t = b̄ − M ā) and M comes from an SVD least-squares
+    solve on the centred, weighted points, which squares no condition number.
+    Needs ≥ 4 points, not coplanar. Returns transform_type 'affine' with its decomposition.
+    Reference: Cashbaugh and Kitts, "Automatic calculation of a transformation matrix between
+    two frames", IEEE Access 6, 2018.
+    """
+    a, b, w, ca, cb = _prepare(src, dst, weights, 4, "affine")
+    cond = _check_rank(a - ca, w, 3, "affine", "source")
+    sw = np.sqrt(w)[:, None]
+    X, *_ = np.linalg.lstsq(sw * (a - ca), sw * (b - cb), rcond=None)
+    M = X.T
+    return _result(M, cb - M @ ca, a, b, w, ca, cb, "affine", "affine", cond, decomposition=decompose_affine(M))
+
+
+def decompose_affine(M):
+    """Describe a 3×3 affine block: see :class:`AffineDecomposition`."""
+    M = np.asarray(M, dtype=np.float64)
+    Q, U = np.linalg.qr(M)
+    signs = np.sign(np.diag(U))
+    signs[signs == 0] = 1.0
+    U = signs[:, None] * U
+    scales = np.diag(U).copy()
+    if np.linalg.det(M) < 0:
+        scales[0] = -scales[0]
+    S = U / np.diag(U)[:, None]
+    return AffineDecomposition(rotation=geometry.nearest_rotation(M), scales=scales,
+                               shear=np.array([S[0, 1], S[0, 2], S[1, 2]]),
+                               principal_scales=np.linalg.svd(M, compute_uv=False))
+
+
+def _cross_covariance(a, b, w, ca, cb):
+    """H = Σ wᵢ (aᵢ − ā)(bᵢ − b̄)ᵀ."""
+    return ((a - ca) * w[:, None]).T @ (b - cb)
+
+
+def register_rigid(src, dst, weights=None):
+    """Least-squares rigid transform by SVD (Arun/Kabsch) with the reflection guard.
+
+    H = Σ wᵢ (aᵢ − ā)(bᵢ − b̄)ᵀ = U S Vᵀ; R = V diag(1, 1, det(V Uᵀ)) Uᵀ; t = b̄ − R ā.
+    Needs ≥ 3 non-collinear points.
+    References: Arun, Huang, Blostein, IEEE PAMI 9(5), 1987; Umeyama, IEEE PAMI 13(4), 1991
+    (the determinant correction).
+    """
+    a, b, w, ca, cb = _prepare(src, dst, weights, 3, "rigid")
+    cond = _check_rank(a - ca, w, 2, "rigid", "source")
+    _check_rank(b - cb, w, 2, "rigid", "destination")
+    U, _, Vt = np.linalg.svd(_cross_covariance(a, b, w, ca, cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ D @ U.T
+    return _result(R, cb - R @ ca, a, b, w, ca, cb, "rigid", "rigid", cond)
+
+
+def register_rigid_horn(src, dst, weights=None):
+    """Least-squares rigid transform by Horn's closed form with unit quaternions.
+
+    From H = Σ wᵢ (aᵢ − ā)(bᵢ − b̄)ᵀ builds the symmetric 4×4 matrix N; the rotation is the unit
+    quaternion (w, x, y, z) of N's largest eigenvalue; t = b̄ − R ā. Agrees with
+    :func:`register_rigid`. Needs ≥ 3 non-collinear points.
+    Reference: Horn, "Closed-form solution of absolute orientation using unit quaternions",
+    JOSA A 4(4), 1987.
+    """
+    a, b, w, ca, cb = _prepare(src, dst, weights, 3, "horn")
+    cond = _check_rank(a - ca, w, 2, "horn", "source")
+    _check_rank(b - cb, w, 2, "horn", "destination")
+    S = _cross_covariance(a, b, w, ca, cb)
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = S
+    N = np.array([
+        [xx + yy + zz, yz - zy, zx - xz, xy - yx],
+        [yz - zy, xx - yy - zz, xy + yx, zx + xz],
+        [zx - xz, xy + yx, -xx + yy - zz, yz + zy],
+        [xy - yx, zx + xz, yz + zy, -xx - yy + zz]])
+    _, vecs = np.linalg.eigh(N)
+    q_wxyz = vecs[:, -1]
+    R = geometry.quat_to_matrix(np.r_[q_wxyz[1:], q_wxyz[0]])
+    return _result(R, cb - R @ ca, a, b, w, ca, cb, "horn", "rigid", cond)
+
+
+def register_similarity(src, dst, weights=None):
+    """Least-squares similarity transform (rotation, translation, isotropic scale), Umeyama.
+
+    Σ = H / Σw = U D Vᵀ (H as in :func:`register_rigid`, transposed); S = diag(1, 1, ±1) so
+    that det(R) = +1; R = V S Uᵀ; c = tr(D S) / σ²ₐ with σ²ₐ the weighted variance of the
+    source; t = b̄ − c R ā. The matrix holds c·R. Needs ≥ 3 non-collinear points.
+    Reference: Umeyama, "Least-squares estimation of transformation parameters between two
+    point patterns", IEEE PAMI 13(4), 1991.
+    """
+    a, b, w, ca, cb = _prepare(src, dst, weights, 3, "similarity")
+    cond = _check_rank(a - ca, w, 2, "similarity", "source")
+    _check_rank(b - cb, w, 2, "similarity", "destination")
+    H = _cross_covariance(a, b, w, ca, cb) / w.sum()
+    U, D, Vt = np.linalg.svd(H)
+    S = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ S @ U.T
+    var_a = np.sum(w * np.sum((a - ca) ** 2, axis=1)) / w.sum()
+    c = float(np.trace(np.diag(D) @ S) / var_a)
+    return _result(c * R, cb - c * R @ ca, a, b, w, ca, cb, "similarity", "similarity", cond, scale=c)
+
+
+#: method name → (function, degrees of freedom p used by the FRE prediction)
+METHODS = {
+    "affine": (register_affine, 12),
+    "rigid": (register_rigid, 6),
+    "horn": (register_rigid_horn, 6),
+    "similarity": (register_similarity, 7),
+}
+
+
+def register_points(src, dst, method="rigid", weights=None):
+    """Register with the named method ('affine', 'rigid', 'horn', 'similarity')."""
+    if method not in METHODS:
+        raise RegistrationError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    return METHODS[method][0](src, dst, weights)
