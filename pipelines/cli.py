@@ -28,9 +28,8 @@ def _register_evaluate(args):
     from .registration import evaluate_groups
     from .report import write_group_report
     pairs = read_point_pairs(args.pairs)
-    evals = [evaluate_groups(pairs, args.method, args.metric, cv=False)]
-    if args.cv:
-        evals.append(evaluate_groups(pairs, args.method, args.metric, cv=True))
+    evals = [evaluate_groups(pairs, args.method, args.metric, cv=cv, min_group_points=args.min_group_points)
+             for cv in ((False, True) if args.cv else (False,))]
     table = write_group_report(evals, args.out, source=args.pairs)
     print(f"{args.method}, {len(evals[0].groups)} groups, per-group {args.metric}:")
     print(table)
@@ -65,6 +64,7 @@ def build_parser():
     ev.add_argument("--metric", choices=list(METRICS), default="rmse",
                     help="per-group figure: rmse (mm), mean distance (mm) or mse (mm²); default rmse")
     ev.add_argument("--cv", action="store_true", help="also leave-one-group-out cross-validation")
+    ev.add_argument("--min-group-points", type=int, default=3, help="smallest group accepted (default: 3)")
     ev.add_argument("--out", required=True, help="folder for stats.md, stats.json, per_group.csv and plots")
     ev.set_defaults(func=_register_evaluate)
 

@@ -5,6 +5,10 @@
 * Quaternions are ``[x, y, z, w]`` (Hamilton, as ROS and scipy), returned with ``w >= 0``.
   A name says ``wxyz`` where a formula needs the scalar first.
 * Rotation angles are radians.
+* Uncertainty of a pose uses one perturbation, everywhere: ``δ = [δt, δφ]`` (6,), translation
+  first (metres) then rotation (radians), both in the parent frame, applied on the left and
+  decoupled: ``perturb(T, δ) = (exp([δφ]×) R, t + δt)``. A 6×6 pose covariance is Cov(δ) in
+  that order. :func:`pose_delta` is its inverse.
 
 Every public function that takes a rotation, quaternion or transform from outside checks it
 (``check_rotation``, ``check_quaternion``, ``check_transform``): NaN, wrong shape, a reflection,
@@ -246,3 +250,43 @@ def interpolate_poses(times, T, query_times):
     q = matrix_to_quat(T[:, :3, :3])
     trans = (1.0 - u)[:, None] * T[i, :3, 3] + u[:, None] * T[i + 1, :3, 3]
     return make_transform(quat_to_matrix(slerp_quaternions(q[i], q[i + 1], u)), trans)
+
+
+def skew(v):
+    """The 3×3 cross-product matrix [v]× of vectors (..., 3): [v]× w = v × w."""
+    v = _array(v, (3,), "vector")
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def so3_exp(phi):
+    """Rotation matrices (..., 3, 3) from rotation vectors (..., 3) (axis × angle, radians)."""
+    phi = _array(phi, (3,), "rotation vector")
+    return Rotation.from_rotvec(phi.reshape(-1, 3)).as_matrix().reshape(phi.shape[:-1] + (3, 3))
+
+
+def so3_log(R):
+    """Rotation vectors (..., 3) (axis × angle, angle in [0, π]) of rotation matrices (..., 3, 3)."""
+    R = check_rotation(R)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+
+
+def perturb(T, delta):
+    """Apply the toolkit's pose perturbation δ = [δt, δφ] (..., 6) to T (..., 4, 4):
+    R' = exp([δφ]×) R, t' = t + δt (parent frame, left, decoupled)."""
+    T = _array(T, (4, 4), "transform")
+    delta = _array(delta, (6,), "perturbation")
+    out = np.array(np.broadcast_to(T, np.broadcast_shapes(T.shape, delta.shape[:-1] + (4, 4))))
+    out[..., :3, :3] = so3_exp(delta[..., 3:]) @ T[..., :3, :3]
+    out[..., :3, 3] = T[..., :3, 3] + delta[..., :3]
+    return out
+
+
+def pose_delta(T_a, T_b):
+    """The perturbation δ (..., 6) with ``perturb(T_b, δ) == T_a``: [t_a − t_b, log(R_a R_bᵀ)]."""
+    T_a = _array(T_a, (4, 4), "T_a")
+    T_b = _array(T_b, (4, 4), "T_b")
+    dR = T_a[..., :3, :3] @ np.swapaxes(T_b[..., :3, :3], -1, -2)
+    return np.concatenate([T_a[..., :3, 3] - T_b[..., :3, 3], so3_log(dR)], axis=-1)

@@ -38,12 +38,13 @@ class GroupEvaluation:
     matrix: np.ndarray
 
 
-def evaluate_groups(pairs, method="affine", metric="rmse", cv=False):
+def evaluate_groups(pairs, method="affine", metric="rmse", cv=False, min_group_points=3):
     """Error per group of paired points (:class:`pipelines.io.PointPairs` with groups).
 
     Fit on all points (``cv=False``), or, for each group, fit on all other groups and measure
     the held-out group (leave-one-group-out cross-validation, ``cv=True``: the honest figure
-    for new points). Distances are converted to millimetres for the metric.
+    for new points). Distances are converted to millimetres for the metric. A group with fewer
+    than ``min_group_points`` points raises RegistrationError: its figure would be noise.
     """
     if metric not in METRICS:
         raise RegistrationError(f"unknown metric {metric!r}; expected one of {', '.join(METRICS)}")
@@ -51,6 +52,10 @@ def evaluate_groups(pairs, method="affine", metric="rmse", cv=False):
         raise RegistrationError("per-group evaluation needs a 'group' column in the points CSV")
     labels, first, inverse = np.unique(pairs.group, return_index=True, return_inverse=True)
     order = np.argsort(first)
+    sizes = np.bincount(inverse, minlength=len(labels))
+    small = [f"{labels[g]!r} ({sizes[g]})" for g in order if sizes[g] < min_group_points]
+    if small:
+        raise RegistrationError(f"group(s) with fewer than {min_group_points} points: {', '.join(small[:10])}")
     fn, unit, _ = METRICS[metric]
     if cv and len(labels) < 2:
         raise RegistrationError("leave-one-group-out needs at least 2 groups")
