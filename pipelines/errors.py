@@ -21,3 +21,7 @@ class FileFormatError(AmbfppError):
 
 class RegistrationError(AmbfppError):
     """Point sets that cannot be registered (too few, degenerate, NaN, mismatched)."""
+
+
+class CalibrationError(AmbfppError):
+    """Data that cannot calibrate what was asked (too few poses, too little rotation, degenerate motion)."""
