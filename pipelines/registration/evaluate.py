@@ -53,7 +53,7 @@ def evaluate_groups(pairs, method="affine", metric="rmse", cv=False, min_group_p
     labels, first, inverse = np.unique(pairs.group, return_index=True, return_inverse=True)
     order = np.argsort(first)
     sizes = np.bincount(inverse, minlength=len(labels))
-    small = [f"{labels[g]!r} ({sizes[g]})" for g in order if sizes[g] < min_group_points]
+    small = [f"'{labels[g]}' ({sizes[g]})" for g in order if sizes[g] < min_group_points]
     if small:
         raise RegistrationError(f"group(s) with fewer than {min_group_points} points: {', '.join(small[:10])}")
     fn, unit, _ = METRICS[metric]
@@ -67,7 +67,7 @@ def evaluate_groups(pairs, method="affine", metric="rmse", cv=False, min_group_p
             try:
                 T = register_points(pairs.src[~inside], pairs.dst[~inside], method).matrix
             except RegistrationError as e:
-                raise RegistrationError(f"group {labels[g]!r} left out: {e}") from None
+                raise RegistrationError(f"group '{labels[g]}' left out: {e}") from None
         else:
             T = full.matrix
         d, _ = fiducial_registration_error(T, pairs.src[inside], pairs.dst[inside])
