@@ -36,6 +36,40 @@ def _register_evaluate(args):
     print(f"report: {Path(args.out) / 'stats.md'}")
 
 
+def _register_phantom(args):
+    from .registration.phantom import register_phantom_files
+    res = register_phantom_files(args.points, args.mesh, args.landmarks, mesh_units=args.mesh_units,
+                                 out_path=args.output, n_starts=args.n_starts,
+                                 inlier_threshold=args.inlier_threshold_mm * 1e-3, tip_radius=args.tip_radius_mm * 1e-3)
+    print(res.summary())
+    print(f"wrote {args.output}")
+
+
+def _calibrate_pivot(args):
+    from .calibration.pivot import pivot_calibration, read_pivot_poses
+    from .io import write_transform_yaml
+    poses = read_pivot_poses(args.poses)
+    if poses.n_skipped:
+        print(f"skipped {poses.n_skipped} line(s) that are not valid poses:")
+        for line, reason in poses.skipped[:10]:
+            print(f"  {args.poses}:{line}: {reason}")
+    res = pivot_calibration(poses.T, method=args.method, threshold_mm=args.threshold_mm, seed=args.seed)
+    path = write_transform_yaml(args.output, res.to_record(tool_frame=args.tool_frame, skipped_lines=poses.n_skipped))
+    print(res.summary())
+    print(f"wrote {path}")
+
+
+def _analyze_chain(args):
+    from .calibration.chain import analyze_chain, load_chain, write_chain_report
+    chain = load_chain(args.chain)
+    a = analyze_chain(chain.links, target=args.target if args.target else chain.target_m,
+                      n_samples=args.samples, seed=args.seed)
+    print(a.to_markdown())
+    if args.out:
+        for p in write_chain_report(a, args.out).values():
+            print(f"wrote {p}")
+
+
 def _demo(args):
     from .demo import run_demo
     print(run_demo(args.out))
@@ -67,6 +101,40 @@ def build_parser():
     ev.add_argument("--min-group-points", type=int, default=3, help="smallest group accepted (default: 3)")
     ev.add_argument("--out", required=True, help="folder for stats.md, stats.json, per_group.csv and plots")
     ev.set_defaults(func=_register_evaluate)
+
+    ph = rsub.add_parser("phantom", help="pointer points (tracker frame) to a phantom mesh by ICP")
+    ph.add_argument("points", help="CSV with x,y,z of the digitised points (tracker frame)")
+    ph.add_argument("mesh", help="phantom mesh (STL, PLY, OBJ, OFF)")
+    ph.add_argument("--mesh-units", choices=["m", "mm"], default="m", help="units of the mesh file (default m)")
+    ph.add_argument("--landmarks", help="paired-point CSV: src = mesh, dst = tracker (a start; default: "
+                    "multi-start search over rotations)")
+    ph.add_argument("--n-starts", type=int, default=64, help="rotations tried without landmarks (default 64)")
+    ph.add_argument("--inlier-threshold-mm", type=float, default=1.0, help="inlier distance (default 1 mm)")
+    ph.add_argument("--tip-radius-mm", type=float, default=0.0, help="ball-tip radius of the pointer (default 0)")
+    ph.add_argument("-o", "--output", required=True, help="transform YAML T_tracker_phantom to write")
+    ph.set_defaults(func=_register_phantom)
+
+    cal = sub.add_parser("calibrate", help="pivot, hand-eye and camera calibration")
+    csub = cal.add_subparsers(dest="calibrate_command", required=True, metavar="SUBCOMMAND")
+    piv = csub.add_parser("pivot", help="tool tip from poses pivoting about a fixed point")
+    piv.add_argument("poses", help="TUM file of T_tracker_tool (lines that are not valid poses are skipped)")
+    piv.add_argument("--method", choices=["algebraic", "sphere", "ransac"], default="algebraic")
+    piv.add_argument("--threshold-mm", type=float, default=None, help="RANSAC inlier distance (default 4 mm)")
+    piv.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
+    piv.add_argument("--tool-frame", default="tool", help="name of the tool frame (default: tool)")
+    piv.add_argument("-o", "--output", required=True, help="transform YAML T_tool_tip to write")
+    piv.set_defaults(func=_calibrate_pivot)
+
+    ana = sub.add_parser("analyze", help="error analysis of calibrated chains")
+    asub = ana.add_subparsers(dest="analyze_command", required=True, metavar="SUBCOMMAND")
+    ch = asub.add_parser("chain", help="first-order and Monte-Carlo uncertainty of a transform chain")
+    ch.add_argument("chain", help="chain YAML (links: transform YAML files or inline matrices, with σ)")
+    ch.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                    help="target point in the last frame, metres (default: the chain file's)")
+    ch.add_argument("--samples", type=int, default=5000, help="Monte-Carlo samples (default 5000)")
+    ch.add_argument("--seed", type=int, default=0)
+    ch.add_argument("--out", help="folder for chain_report.md, chain_shares.png, chain_analysis.json")
+    ch.set_defaults(func=_analyze_chain)
 
     demo = sub.add_parser("demo", help="run the sample evaluation and write a report")
     demo.add_argument("--out", default="out/demo", help="report folder (default: out/demo)")

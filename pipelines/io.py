@@ -150,17 +150,13 @@ class PointPairs:
         return len(self.src)
 
 
-def read_point_pairs(path):
-    """Read a paired-point CSV (header ``src_x,src_y,src_z,dst_x,dst_y,dst_z[,group]``).
-
-    Lines starting with '#' are comments; a comment ``# units: mm`` (or ``m``) before the header
-    declares the unit, metres by default; points are returned in metres. Groups are kept as
-    strings in order of appearance.
-    """
-    lines = _read_lines(path)
-    units = "m"
-    body = []
-    for lineno, raw in enumerate(lines, 1):
+def _read_length_table(path, columns, label_column=None):
+    """Read a CSV of lengths: '#' comments, an optional ``# units: mm|m`` comment before the
+    header, a header naming at least ``columns`` (any order, other columns ignored), and
+    rows of numbers. Returns (values (N, len(columns)) in metres, labels list or None); the
+    labels are the ``label_column`` strings when the header has that column."""
+    units, body = "m", []
+    for lineno, raw in enumerate(_read_lines(path), 1):
         s = raw.strip()
         if s.startswith("#"):
             key, _, value = s[1:].partition(":")
@@ -171,31 +167,51 @@ def read_point_pairs(path):
             continue
         if s:
             body.append((lineno, raw))
+    expected = ",".join(columns) + (f"[,{label_column}]" if label_column else "")
     if not body:
-        raise FileFormatError(path, None, f"empty: expected a header {','.join(PAIR_COLUMNS)}[,group]")
+        raise FileFormatError(path, None, f"empty: expected a header {expected}")
     head_line, head = body[0]
     header = [h.strip() for h in next(csv.reader([head]))]
-    missing = [c for c in PAIR_COLUMNS if c not in header]
+    missing = [c for c in columns if c not in header]
     if missing:
         raise FileFormatError(path, head_line, f"header is missing column(s) {', '.join(missing)} "
-                              f"(expected {','.join(PAIR_COLUMNS)}[,group], got {','.join(header)})")
-    cols = [header.index(c) for c in PAIR_COLUMNS]
-    gcol = header.index("group") if "group" in header else None
-    values, groups = [], []
+                              f"(expected {expected}, got {','.join(header)})")
+    cols = [header.index(c) for c in columns]
+    lcol = header.index(label_column) if label_column in header else None
+    values, labels = [], []
     for lineno, raw in body[1:]:
         row = next(csv.reader([raw]))
         if len(row) != len(header):
             raise FileFormatError(path, lineno, f"expected {len(header)} fields ({','.join(header)}), got {len(row)}")
-        values.append([_parse_float(path, lineno, row[c].strip(), PAIR_COLUMNS[k]) for k, c in enumerate(cols)])
-        if gcol is not None:
-            g = row[gcol].strip()
-            if not g:
-                raise FileFormatError(path, lineno, "group: expected a label, got an empty field")
-            groups.append(g)
+        values.append([_parse_float(path, lineno, row[c].strip(), columns[k]) for k, c in enumerate(cols)])
+        if lcol is not None:
+            label = row[lcol].strip()
+            if not label:
+                raise FileFormatError(path, lineno, f"{label_column}: expected a label, got an empty field")
+            labels.append(label)
     if not values:
         raise FileFormatError(path, None, "no data rows after the header")
-    v = np.array(values) * UNIT_SCALE[units]
-    return PointPairs(v[:, :3], v[:, 3:], np.array(groups) if gcol is not None else None)
+    return np.array(values) * UNIT_SCALE[units], (labels if lcol is not None else None)
+
+
+def read_point_pairs(path):
+    """Read a paired-point CSV (header ``src_x,src_y,src_z,dst_x,dst_y,dst_z[,group]``).
+
+    Lines starting with '#' are comments; a comment ``# units: mm`` (or ``m``) before the header
+    declares the unit, metres by default; points are returned in metres. Groups are kept as
+    strings in order of appearance.
+    """
+    v, groups = _read_length_table(path, PAIR_COLUMNS, "group")
+    return PointPairs(v[:, :3], v[:, 3:], np.array(groups) if groups is not None else None)
+
+
+POINT_COLUMNS = ("x", "y", "z")
+
+
+def read_points(path):
+    """Read a points CSV (header ``x,y,z``, other columns ignored) into an (N, 3) array in
+    metres; ``# units: mm`` before the header declares millimetres."""
+    return _read_length_table(path, POINT_COLUMNS)[0]
 
 
 def write_point_pairs(path, pairs):
@@ -339,3 +355,142 @@ def _yaml_matrix(path, doc, key, shape, required=False):
     if not np.all(np.isfinite(a)):
         raise FileFormatError(path, None, f"{key}: contains NaN or infinity")
     return a
+
+
+# --------------------------------------------------------------------------- camera YAML
+#: ROS distortion model names and their coefficient counts (image_geometry / camera_calibration)
+DISTORTION_MODELS = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4}
+#: the keys of a ROS camera_calibration YAML, in the order ROS writes them
+CAMERA_YAML_KEYS = ("image_width", "image_height", "camera_name", "camera_matrix", "distortion_model",
+                    "distortion_coefficients", "rectification_matrix", "projection_matrix")
+
+
+@dataclass
+class CameraModel:
+    """A pinhole camera as ROS ``sensor_msgs/CameraInfo`` describes it (OpenCV conventions).
+
+    K (3, 3): intrinsic matrix, pixels (pixel centres at integer coordinates).
+    dist (n,): distortion coefficients in OpenCV order (plumb_bob: k1 k2 p1 p2 k3;
+    rational_polynomial: k1 k2 p1 p2 k3 k4 k5 k6). width, height: image size in pixels.
+    R (3, 3): rectification rotation (identity for a mono camera). P (3, 4): projection matrix
+    of the rectified image (``[K | 0]`` for a mono camera; for the right camera of a stereo pair
+    ``P[0, 3] = −fx' · baseline``, baseline in the units of the calibration board).
+    ``None`` for R or P means identity and ``[K | 0]``.
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+    width: int
+    height: int
+    name: str = "camera"
+    distortion_model: str = "plumb_bob"
+    R: np.ndarray = None
+    P: np.ndarray = None
+
+    def __post_init__(self):
+        self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        self.dist = np.asarray(self.dist, dtype=np.float64).ravel()
+        self.width, self.height = int(self.width), int(self.height)
+        self.R = np.eye(3) if self.R is None else np.asarray(self.R, dtype=np.float64).reshape(3, 3)
+        self.P = (np.hstack([self.K, np.zeros((3, 1))]) if self.P is None
+                  else np.asarray(self.P, dtype=np.float64).reshape(3, 4))
+
+    @property
+    def image_size(self):
+        """(width, height) in pixels, the order OpenCV takes."""
+        return (self.width, self.height)
+
+
+def _check_camera_model(model):
+    """Problems of a CameraModel as a list of messages (empty when it is valid)."""
+    problems = []
+    n = DISTORTION_MODELS.get(model.distortion_model)
+    if n is None:
+        problems.append(f"distortion_model: expected one of {sorted(DISTORTION_MODELS)}, got {model.distortion_model!r}")
+    elif model.dist.size != n:
+        problems.append(f"distortion_coefficients: {model.distortion_model} has {n} coefficients, got {model.dist.size}")
+    K = model.K
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or np.abs(K[2] - [0, 0, 1]).max() > 1e-12 or K[1, 0] != 0:
+        problems.append(f"camera_matrix: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K.tolist()}")
+    if model.width <= 0 or model.height <= 0:
+        problems.append(f"image size must be positive, got {model.width}×{model.height}")
+    for name, a in (("camera_matrix", K), ("distortion_coefficients", model.dist),
+                    ("rectification_matrix", model.R), ("projection_matrix", model.P)):
+        if not np.all(np.isfinite(a)):
+            problems.append(f"{name}: contains NaN or infinity")
+    try:
+        geometry.check_rotation(model.R, tol=1e-6, name="rectification_matrix")
+    except GeometryError as e:
+        problems.append(str(e))
+    return problems
+
+
+def write_camera_yaml(path, model):
+    """Write a :class:`CameraModel` as a ROS camera_calibration YAML (the file
+    ``camera_calibration`` writes and ``camera_info_manager`` reads): ``image_width``,
+    ``image_height``, ``camera_name``, ``camera_matrix``, ``distortion_model``,
+    ``distortion_coefficients``, ``rectification_matrix``, ``projection_matrix``, each matrix
+    as ``{rows, cols, data}`` with ``data`` row-major. Raises FileFormatError for a model
+    that would not read back (wrong coefficient count, non-rotation R, NaN)."""
+    problems = _check_camera_model(model)
+    if problems:
+        raise FileFormatError(path, None, "cannot write camera YAML: " + "; ".join(problems))
+
+    def mat(a, rows, cols):
+        return {"rows": rows, "cols": cols, "data": [float(v) for v in np.asarray(a).ravel()]}
+
+    doc = {"image_width": model.width, "image_height": model.height, "camera_name": str(model.name),
+           "camera_matrix": mat(model.K, 3, 3), "distortion_model": model.distortion_model,
+           "distortion_coefficients": mat(model.dist, 1, model.dist.size),
+           "rectification_matrix": mat(model.R, 3, 3), "projection_matrix": mat(model.P, 3, 4)}
+    return atomic_write(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120))
+
+
+def _camera_yaml_matrix(path, doc, key, shape):
+    node = doc.get(key)
+    if not isinstance(node, dict) or not {"rows", "cols", "data"} <= set(node):
+        raise FileFormatError(path, None, f"{key}: expected a mapping with rows, cols, data, got {node!r:.80}")
+    try:
+        rows, cols = int(node["rows"]), int(node["cols"])
+        data = np.array(node["data"], dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise FileFormatError(path, None, f"{key}: rows, cols must be integers and data numbers") from None
+    want_rows, want_cols = shape
+    if rows != want_rows or (want_cols is not None and cols != want_cols):
+        raise FileFormatError(path, None, f"{key}: expected {want_rows}×{want_cols or 'n'}, got {rows}×{cols}")
+    if data.size != rows * cols:
+        raise FileFormatError(path, None, f"{key}: rows × cols = {rows * cols} but data has {data.size} values")
+    return data.reshape(rows, cols)
+
+
+def read_camera_yaml(path):
+    """Read a ROS camera_calibration YAML into a :class:`CameraModel` (see
+    :func:`write_camera_yaml` for the keys). Every key is required; matrix shapes, the
+    coefficient count of the distortion model, the form of K and the rotation R are checked,
+    and a problem raises FileFormatError naming the key."""
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except OSError as e:
+        raise FileFormatError(path, None, e.strerror or str(e)) from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        raise FileFormatError(path, mark.line + 1 if mark else None, f"not valid YAML ({getattr(e, 'problem', e)})") from None
+    if not isinstance(doc, dict):
+        raise FileFormatError(path, None, f"expected a mapping with keys {', '.join(CAMERA_YAML_KEYS)}")
+    missing = [k for k in CAMERA_YAML_KEYS if k not in doc]
+    if missing:
+        raise FileFormatError(path, None, f"missing key(s) {', '.join(missing)} of a ROS camera_calibration YAML")
+    try:
+        width, height = int(doc["image_width"]), int(doc["image_height"])
+    except (TypeError, ValueError):
+        raise FileFormatError(path, None, "image_width, image_height: expected integers") from None
+    model = CameraModel(
+        K=_camera_yaml_matrix(path, doc, "camera_matrix", (3, 3)),
+        dist=_camera_yaml_matrix(path, doc, "distortion_coefficients", (1, None)).ravel(),
+        width=width, height=height, name=str(doc["camera_name"]), distortion_model=str(doc["distortion_model"]),
+        R=_camera_yaml_matrix(path, doc, "rectification_matrix", (3, 3)),
+        P=_camera_yaml_matrix(path, doc, "projection_matrix", (3, 4)))
+    problems = _check_camera_model(model)
+    if problems:
+        raise FileFormatError(path, None, "; ".join(problems))
+    return model

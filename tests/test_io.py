@@ -2,6 +2,7 @@ import os
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from pipelines import geometry as g
 from pipelines import io
@@ -137,3 +138,35 @@ def test_write_tum_rejects_bad_rotation(tmp_path):
     with pytest.raises(Exception, match="not orthonormal"):
         io.write_tum(tmp_path / "x.tum", [0.0], T[None])
     assert not (tmp_path / "x.tum").exists()
+
+
+def test_read_points_units_and_errors(tmp_path):
+    p = tmp_path / "points.csv"
+    p.write_text("# digitised with the pointer\n# units: mm\nlabel,x,y,z\na,1.5,-2,300\nb,0,0.25,1e3\n")
+    assert np.allclose(io.read_points(p), [[1.5e-3, -2e-3, 0.3], [0, 0.25e-3, 1.0]])
+    p.write_text("x,y,z\n0.1,0.2,0.3\n")
+    assert np.allclose(io.read_points(p), [[0.1, 0.2, 0.3]])
+    bad = {"x,y,z\n0.1,0.2,0.3\n0.1,oops,0.3\n": ("points.csv:3", "y: expected a number"),
+           "x,y\n0.1,0.2\n": ("points.csv:1", "missing column"),
+           "x,y,z\n0.1,0.2\n": ("points.csv:2", "expected 3 fields"),
+           "# units: inch\nx,y,z\n": ("points.csv:1", "units"),
+           "x,y,z\n": ("points.csv", "no data rows"),
+           "x,y,z\n0,0,nan\n": ("points.csv:2", "finite")}
+    for text, (where, what) in bad.items():
+        p.write_text(text)
+        with pytest.raises(FileFormatError, match=what) as e:
+            io.read_points(p)
+        assert where in str(e.value)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(*[st.floats(-2.0, 2.0, allow_nan=False)] * 3), min_size=1, max_size=20))
+def test_read_points_round_trip_in_mm(tmp_path_factory, rows):
+    P = np.array(rows)
+    path = tmp_path_factory.mktemp("pts") / "p.csv"
+    body = "".join(f"{float(x)!r},{float(y)!r},{float(z)!r}\n" for x, y, z in P * 1e3)
+    path.write_text("# units: mm\nx,y,z\n" + body)
+    assert np.allclose(io.read_points(path), P, rtol=1e-12, atol=1e-15)
+
+
+# --------------------------------------------------------------------------- registration
