@@ -1,0 +1,71 @@
+"""The calibration subcommands as a user runs them (installed ``ambfpp`` in a subprocess)."""
+
+import numpy as np
+import yaml
+
+from pipelines import geometry
+from pipelines.calibration.pivot import pivot_calibration, read_pivot_poses
+from pipelines.io import PointPairs, TransformRecord, read_transform_yaml, write_point_pairs, write_transform_yaml
+
+from test_cli import run
+
+
+def test_calibrate_pivot_on_real_data(shared_data, tmp_path):
+    tum = shared_data / "pivot_sksurgery" / "poses.tum"
+    p = run("calibrate", "pivot", tum, "--method", "ransac", "--seed", "0", "-o", tmp_path / "tip.yaml")
+    assert "tip offset" in p.stdout and "51 of 57 poses" in p.stdout
+    rec = read_transform_yaml(tmp_path / "tip.yaml")
+    ref = pivot_calibration(read_pivot_poses(tum).T, "ransac", seed=0)
+    assert np.allclose(rec.matrix[:3, 3], ref.tip_offset) and np.allclose(rec.covariance[:3, :3], ref.tip_covariance)
+    assert rec.method == "pivot_ransac" and rec.n_samples == 51
+
+
+def test_calibrate_pivot_skips_bad_lines_and_refuses_little_rotation(tmp_path):
+    rng = np.random.default_rng(0)
+    lines = []
+    for i in range(30):
+        R = geometry.so3_exp(rng.normal(0, 0.01, 3))           # almost no rotation
+        t = R @ [0, 0, -0.2] + [0.1, 0.2, 1.5]
+        q = geometry.matrix_to_quat(R)
+        lines.append(f"{i * 0.01} {t[0]} {t[1]} {t[2]} {q[0]} {q[1]} {q[2]} {q[3]}")
+    lines.insert(4, "0.035 1 2 3 0 0 0")                        # a broken line
+    (tmp_path / "flat.tum").write_text("\n".join(lines) + "\n")
+    p = run("calibrate", "pivot", tmp_path / "flat.tum", "-o", tmp_path / "tip.yaml", ok=False)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert "skipped 1 line" in p.stdout and f"{tmp_path / 'flat.tum'}:5" in p.stdout
+    assert "spread" in p.stderr and "15" in p.stderr
+    assert not (tmp_path / "tip.yaml").exists()
+
+
+def test_analyze_chain(tmp_path):
+    T = geometry.make_transform(geometry.so3_exp([0.1, 0.2, 0.3]), [0.1, 0, 0.3])
+    write_transform_yaml(tmp_path / "cam_marker.yaml", TransformRecord(
+        T, "cam_marker", "cam", covariance=np.diag([1e-8] * 3 + [1e-6] * 3)))
+    (tmp_path / "chain.yaml").write_text(yaml.safe_dump({
+        "units": "mm", "target_point_mm": [0, 0, 150],
+        "links": [{"file": "cam_marker.yaml", "inverse": True},
+                  {"name": "tool", "matrix": np.eye(4).tolist(), "sigma_translation_mm": 0.1,
+                   "sigma_rotation_deg": 0.05}]}))
+    out = tmp_path / "report"
+    p = run("analyze", "chain", tmp_path / "chain.yaml", "--out", out)
+    assert "cam_marker" in p.stdout and "tool" in p.stdout
+    for name in ("chain_report.md", "chain_shares.png", "chain_analysis.json"):
+        assert (out / name).stat().st_size > 0
+    p = run("analyze", "chain", tmp_path / "missing.yaml", ok=False)
+    assert p.returncode == 2 and "missing.yaml" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_register_phantom(tmp_path):
+    import open3d as o3d
+    from test_phantom import T_TRUE, digitise, make_phantom_mesh
+    mesh = make_phantom_mesh(resolution=60)
+    assert o3d.io.write_triangle_mesh(str(tmp_path / "phantom.ply"), mesh)
+    pts = digitise(mesh, seed=3)[0]
+    (tmp_path / "points.csv").write_text("x,y,z\n" + "".join(f"{x!r},{y!r},{z!r}\n" for x, y, z in pts.tolist()))
+    lm = np.array([[0.0, 0.0, 0.05], [0.08, 0.0, 0.0], [0.0, 0.06, 0.0], [-0.08, 0.0, 0.0]])
+    write_point_pairs(tmp_path / "lm.csv", PointPairs(lm, geometry.transform_points(T_TRUE, lm)))
+    p = run("register", "phantom", tmp_path / "points.csv", tmp_path / "phantom.ply", "--landmarks",
+            tmp_path / "lm.csv", "-o", tmp_path / "T.yaml")
+    assert "RMS distance" in p.stdout
+    dt, dr = geometry.pose_error(read_transform_yaml(tmp_path / "T.yaml").matrix, T_TRUE)
+    assert dt < 1e-4 and np.rad2deg(dr) < 0.1
