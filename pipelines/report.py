@@ -43,12 +43,18 @@ def stats_markdown(columns, unit):
     return "\n".join(lines) + "\n"
 
 
-def _save(fig, path):
+def figure_png(fig, dpi=120):
+    """PNG bytes of a matplotlib figure; a pyplot figure is closed afterwards."""
     import matplotlib.pyplot as plt
     buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
     plt.close(fig)
-    return atomic_write(path, buf.getvalue())
+    return buf.getvalue()
+
+
+def save_figure(fig, path, dpi=120):
+    """Write a matplotlib figure as PNG through a temporary file and a rename; returns the path."""
+    return atomic_write(path, figure_png(fig, dpi))
 
 
 def plot_group_errors(series, labels, unit, out_dir, title="per-group error"):
@@ -74,14 +80,14 @@ def plot_group_errors(series, labels, unit, out_dir, title="per-group error"):
     ax.set(xlabel="group", ylabel=ylabel, title=title)
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
-    paths = [_save(fig, out / "line.png")]
+    paths = [save_figure(fig, out / "line.png")]
 
     fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(series), 4))
     ax.boxplot(list(series.values()), showmeans=True)
     ax.set_xticks(np.arange(1, len(series) + 1), list(series))
     ax.set(ylabel=ylabel, title=title)
     ax.grid(alpha=0.3, axis="y")
-    paths.append(_save(fig, out / "box.png"))
+    paths.append(save_figure(fig, out / "box.png"))
 
     fig, ax = plt.subplots(figsize=(5, 3.5))
     allv = np.concatenate([np.asarray(e) for e in series.values()])
@@ -92,7 +98,7 @@ def plot_group_errors(series, labels, unit, out_dir, title="per-group error"):
     if len(series) > 1:
         ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
-    paths.append(_save(fig, out / "hist.png"))
+    paths.append(save_figure(fig, out / "hist.png"))
     return paths
 
 

@@ -47,7 +47,6 @@ part). An inline ``matrix`` needs sigma keys; a file without ``covariance`` need
 Unknown keys are errors (a misspelt sigma would otherwise be silently ignored).
 """
 
-import io as _io
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +57,7 @@ import yaml
 from .. import geometry
 from ..errors import CalibrationError, FileFormatError, GeometryError
 from ..io import UNIT_SCALE, TransformRecord, atomic_write, read_transform_yaml, write_transform_yaml
+from ..report import figure_png
 
 #: tolerance for a covariance's symmetry and smallest eigenvalue, relative to its largest entry
 COV_TOL = 1e-9
@@ -595,9 +595,7 @@ def _bar_chart_png(analysis):
     ax.set_title(f"{analysis.first_frame} → {analysis.last_frame}")
     fig.legend(loc="outside lower center", ncol=2, fontsize=8)
     ax.grid(axis="x", alpha=0.3)
-    buf = _io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
-    return buf.getvalue()
+    return figure_png(fig)
 
 
 def _json_value(x):

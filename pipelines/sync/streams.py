@@ -1,0 +1,220 @@
+"""Timestamped pose streams as the sync stage sees them: visible samples only, and where one
+may interpolate between them.
+
+A tracker pose whose stamp is 0 means "tool not visible" (the Atracsys ROS bridge still
+publishes it, with ``header.stamp`` = 0): such a sample is never used as a pose. Its position
+in the recorded order still says something: the tool was hidden between the visible samples
+on either side, so no pose may be interpolated across it. When poses come from a TUM file the
+hidden samples may simply be missing; the spacing check (``max_gap_s``) then catches the hole.
+
+Readers for the command line: :func:`read_tracker_tum` (a TUM file that may hold stamp-0
+lines) and :func:`read_frame_times` (a CSV of frame timestamps).
+"""
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import geometry
+from ..errors import FileFormatError, GeometryError, SyncError
+from ..io import PoseTrajectory, read_tum
+
+#: the stamp of a sample whose tool was not visible
+HIDDEN_STAMP = 0.0
+#: default largest spacing of two samples one may interpolate between, as a multiple of the
+#: stream's median spacing (2.5: one lost sample is bridged, two are not)
+GAP_FACTOR = 2.5
+
+STATUS_OK = "ok"
+STATUS_HIDDEN = "hidden"
+STATUS_GAP = "gap"
+STATUS_OUTSIDE = "outside"
+STATUSES = (STATUS_OK, STATUS_HIDDEN, STATUS_GAP, STATUS_OUTSIDE)
+
+
+@dataclass
+class PoseStream:
+    """The visible samples of a pose stream, in time order.
+
+    times (N,) seconds, strictly increasing; T (N, 4, 4) rigid poses, metres.
+    hidden_between (N − 1,) bool: hidden (stamp-0) samples were recorded between sample i and
+    i + 1. max_gap_s: the largest spacing interpolated across. n_hidden: hidden samples removed.
+    """
+
+    times: np.ndarray
+    T: np.ndarray
+    hidden_between: np.ndarray
+    max_gap_s: float
+    n_hidden: int
+    name: str = "stream"
+
+    def __len__(self):
+        return len(self.times)
+
+    @property
+    def median_dt(self):
+        """Median spacing of the visible samples (s)."""
+        return float(np.median(np.diff(self.times)))
+
+    def locate(self, query_times):
+        """Whether a pose can be interpolated at each query time: an array (M,) of status
+        strings, in this order of precedence: 'outside' (before the first or after the last
+        visible sample), 'ok' (on a sample), 'hidden' (the bracketing samples straddle hidden
+        samples), 'gap' (they are more than ``max_gap_s`` apart), otherwise 'ok'."""
+        q = np.atleast_1d(np.asarray(query_times, dtype=np.float64))
+        t = self.times
+        i = np.clip(np.searchsorted(t, q, side="right") - 1, 0, len(t) - 2)
+        on_sample = (q == t[i]) | (q == t[i + 1])
+        status = np.full(q.shape, STATUS_OK, dtype="<U7")
+        status[(t[i + 1] - t[i] > self.max_gap_s) & ~on_sample] = STATUS_GAP
+        status[self.hidden_between[i] & ~on_sample] = STATUS_HIDDEN
+        status[~np.isfinite(q) | (q < t[0]) | (q > t[-1])] = STATUS_OUTSIDE
+        return status
+
+    def interpolate(self, query_times):
+        """Poses (M, 4, 4) at query times that :meth:`locate` calls 'ok' (slerp + linear,
+        :func:`pipelines.geometry.interpolate_poses`)."""
+        return geometry.interpolate_poses(self.times, self.T, query_times)
+
+
+def pose_stream(times, T, max_gap_s=None, name="stream"):
+    """Validate a recorded pose stream and keep its visible samples.
+
+    times: (N,) seconds in recorded order, ``0`` for a hidden sample; T: (N, 4, 4) poses, metres
+    (rows of hidden samples are not looked at). max_gap_s: largest spacing of two visible samples
+    that may be interpolated across; None = :data:`GAP_FACTOR` × the median spacing.
+    Returns :class:`PoseStream`. Raises SyncError on wrong shapes, NaN stamps, fewer than 2
+    visible samples, stamps that do not increase, or a visible pose that is not rigid.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SyncError(f"{name}: poses must be a numeric (N, 4, 4) array") from None
+    if t.ndim != 1 or T.shape != (len(t), 4, 4):
+        raise SyncError(f"{name}: expected times (N,) and poses (N, 4, 4), got {t.shape} and {T.shape}")
+    if not np.all(np.isfinite(t)):
+        raise SyncError(f"{name}: {np.count_nonzero(~np.isfinite(t))} timestamps are NaN or infinite")
+    hidden = t == HIDDEN_STAMP
+    vis = np.flatnonzero(~hidden)
+    if len(vis) < 2:
+        raise SyncError(f"{name}: {len(vis)} visible samples (of {len(t)}; stamp 0 = hidden), need at least 2")
+    tv = t[vis]
+    back = np.flatnonzero(np.diff(tv) <= 0)
+    if back.size:
+        j = back[0]
+        raise SyncError(f"{name}: timestamps must increase; visible sample {vis[j + 1]} at {tv[j + 1]:.6f} s "
+                        f"follows {tv[j]:.6f} s ({back.size} such places)")
+    try:
+        Tv = geometry.check_transform(T[vis], name=f"{name} poses")
+    except GeometryError as e:
+        raise SyncError(str(e)) from None
+    n_hidden_before = np.cumsum(hidden)[vis]
+    between = np.diff(n_hidden_before) > 0
+    if max_gap_s is None:
+        max_gap_s = GAP_FACTOR * float(np.median(np.diff(tv)))
+    elif not (np.isfinite(max_gap_s) and max_gap_s > 0):
+        raise SyncError(f"{name}: max_gap_s must be a positive number of seconds, got {max_gap_s}")
+    return PoseStream(tv, Tv, between, float(max_gap_s), int(hidden.sum()), name)
+
+
+# --------------------------------------------------------------------------- readers
+def _content_lines(path):
+    """(line number, text) of the non-empty, non-comment lines of a text file."""
+    try:
+        lines = Path(path).read_text().splitlines()
+    except UnicodeDecodeError as e:
+        raise FileFormatError(path, None, f"not a text file ({e.reason})") from None
+    except OSError as e:
+        raise FileFormatError(path, None, e.strerror or str(e)) from None
+    return [(n, s.strip()) for n, s in enumerate(lines, 1) if s.strip() and not s.strip().startswith("#")]
+
+
+def _is_hidden_line(text):
+    try:
+        return float(text.replace(",", " ").split()[0]) == HIDDEN_STAMP
+    except (ValueError, IndexError):
+        return False
+
+
+def read_tracker_tum(path):
+    """Read a tracker TUM file (``t tx ty tz qx qy qz qw``, s, m) that may hold hidden samples.
+
+    A line whose stamp is 0 is a hidden sample, whatever its pose columns hold (the bridge may
+    write zeros, which are no quaternion): it is kept, in file order, as time 0 with an
+    identity pose, so :func:`pose_stream` knows where the tool was hidden. Any other malformed
+    line raises FileFormatError (file, line, reason). Returns a
+    :class:`pipelines.io.PoseTrajectory` (``skipped`` is empty).
+    """
+    traj = read_tum(path, skip_invalid=True)
+    bad = dict(traj.skipped)
+    times, T = [], []
+    kept = iter(zip(traj.times, traj.T))
+    for lineno, text in _content_lines(path):
+        if lineno in bad:
+            if not _is_hidden_line(text):
+                raise FileFormatError(path, lineno, bad[lineno])
+            times.append(HIDDEN_STAMP)
+            T.append(np.eye(4))
+        else:
+            ti, Ti = next(kept)
+            times.append(ti)
+            T.append(Ti if ti != HIDDEN_STAMP else np.eye(4))
+    return PoseTrajectory(np.array(times), np.array(T), [])
+
+
+@dataclass
+class FrameTimes:
+    """Frame timestamps: ``index`` (N,) int frame numbers, ``times`` (N,) seconds."""
+
+    index: np.ndarray
+    times: np.ndarray
+
+    def __len__(self):
+        return len(self.times)
+
+
+def read_frame_times(path):
+    """Read frame timestamps from a CSV file.
+
+    Either a header naming a ``frame_time`` column (seconds) and optionally a ``frame_index``
+    column (integers; default: the row number from 0) — the frame index CSV that
+    :func:`pipelines.sync.write_frame_index` writes reads back this way — or no header and one
+    time per line. ``#`` lines are comments. Returns :class:`FrameTimes`; raises FileFormatError
+    naming the line on anything else.
+    """
+    rows = _content_lines(path)
+    if not rows:
+        raise FileFormatError(path, None, "no frame times (expected a 'frame_time' column or one time per line)")
+    first = [c.strip() for c in next(csv.reader([rows[0][1]]))]
+    try:
+        float(first[0])
+        header = None
+    except ValueError:
+        header = first
+    if header is not None:
+        if "frame_time" not in header:
+            raise FileFormatError(path, rows[0][0], f"header must name a 'frame_time' column, got {','.join(header)}")
+        tcol = header.index("frame_time")
+        icol = header.index("frame_index") if "frame_index" in header else None
+        rows = rows[1:]
+    else:
+        tcol, icol = 0, None
+    width = len(header) if header is not None else 1
+    index, times = [], []
+    for k, (lineno, text) in enumerate(rows):
+        fields = [c.strip() for c in next(csv.reader([text]))]
+        if len(fields) != width:
+            raise FileFormatError(path, lineno, f"expected {width} field(s), got {len(fields)}")
+        try:
+            times.append(float(fields[tcol]))
+            index.append(int(fields[icol]) if icol is not None else k)
+        except ValueError:
+            raise FileFormatError(path, lineno, f"expected a number, got {text!r}") from None
+        if not np.isfinite(times[-1]):
+            raise FileFormatError(path, lineno, f"frame_time must be finite, got {fields[tcol]!r}")
+    if not times:
+        raise FileFormatError(path, None, "no frame times after the header")
+    return FrameTimes(np.array(index, dtype=np.int64), np.array(times))
