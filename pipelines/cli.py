@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from . import __version__
 from .errors import AmbfppError
 
@@ -68,6 +70,45 @@ def _analyze_chain(args):
     if args.out:
         for p in write_chain_report(a, args.out).values():
             print(f"wrote {p}")
+
+
+def _video_deinterlace(args):
+    from .video.deinterlace import deinterlace_video
+    run = deinterlace_video(args.source, args.out, keep=args.keep, split=args.split_fields, detect_only=args.detect_only,
+                            topic=args.topic, fps=args.fps, top_first=not args.bottom_first, threshold=args.threshold,
+                            warn=lambda m: print(m, file=sys.stderr))
+    r = run.report
+    verdict = "interlaced" if r.overall else "progressive"
+    print(f"{len(r.ratios)} frames: {int(r.interlaced.sum())} look interlaced (comb ratio median "
+          f"{float(np.median(r.ratios)):.2f}, threshold {r.threshold:g}); overall: {verdict}")
+    if run.written:
+        if not r.overall:
+            print("note: the frames do not look interlaced; deinterlacing halved their vertical resolution")
+        print(f"wrote {len(run.written)} frames to {Path(args.out) / 'frames'} (index: {Path(args.out) / 'frames.csv'})")
+    print(f"per-frame verdicts: {Path(args.out) / 'interlace.csv'}")
+
+
+def _sync_estimate(args):
+    from .sync import sync_estimate
+    est = sync_estimate(args.tracker, args.video, max_offset_s=args.max_offset_s, plot_path=args.plot)
+    print(est.summary())
+    if args.plot:
+        print(f"wrote {args.plot}")
+
+
+def _sync_pair(args):
+    from .sync import sync_pair
+    paired = sync_pair(args.tracker, args.frames, args.offset_s, args.output, args.index, max_gap_s=args.max_gap_s)
+    print(paired.summary())
+    print(f"wrote {args.output} and {args.index}")
+
+
+def _analyze_tracker_accuracy(args):
+    from .analysis import analyze_tracker_accuracy
+    r = analyze_tracker_accuracy(args.poses, args.out, step_mm=args.step_mm,
+                                 velocity_threshold_mm_s=args.velocity_threshold_mm_s, min_segment_s=args.min_segment_s)
+    print(r.summary())
+    print(f"report: {Path(args.out) / 'tracker_accuracy.md'}")
 
 
 def _demo(args):
@@ -135,6 +176,46 @@ def build_parser():
     ch.add_argument("--seed", type=int, default=0)
     ch.add_argument("--out", help="folder for chain_report.md, chain_shares.png, chain_analysis.json")
     ch.set_defaults(func=_analyze_chain)
+
+    ta = asub.add_parser("tracker-accuracy", help="steps of a marker moved by a micrometer stage")
+    ta.add_argument("poses", help="TUM file of the marker's poses")
+    ta.add_argument("--step-mm", type=float, default=5.0, help="commanded step (default 5 mm)")
+    ta.add_argument("--velocity-threshold-mm-s", type=float, default=0.5,
+                    help="speed below which the marker counts as still (default 0.5 mm/s)")
+    ta.add_argument("--min-segment-s", type=float, default=0.5, help="shortest still segment (default 0.5 s)")
+    ta.add_argument("--out", required=True, help="folder for tracker_accuracy.md/.json/.png")
+    ta.set_defaults(func=_analyze_tracker_accuracy)
+
+    syn = sub.add_parser("sync", help="tracker–video time alignment and frame pairing")
+    ssub = syn.add_subparsers(dest="sync_command", required=True, metavar="SUBCOMMAND")
+    se = ssub.add_parser("estimate", help="time offset by cross-correlating angular speeds")
+    se.add_argument("tracker", help="TUM file of the tracker's poses")
+    se.add_argument("video", help="TUM file of the video-derived poses (target pose per frame, by PnP)")
+    se.add_argument("--max-offset-s", type=float, default=0.5, help="lag window ± (default 0.5 s)")
+    se.add_argument("--plot", help="PNG of the correlation and the aligned speeds")
+    se.set_defaults(func=_sync_estimate)
+    sp = ssub.add_parser("pair", help="the tracker pose (slerp) at every frame time + offset")
+    sp.add_argument("tracker", help="TUM file of the tracker's poses (stamp-0 lines = hidden)")
+    sp.add_argument("frames", help="CSV with a frame_time column (or one time per line)")
+    sp.add_argument("--offset-s", type=float, required=True, help="from 'sync estimate': tracker time = frame time + offset")
+    sp.add_argument("--max-gap-s", type=float, default=None, help="largest tracker gap bridged (default 2.5 samples)")
+    sp.add_argument("-o", "--output", required=True, help="TUM of paired poses at the frame times")
+    sp.add_argument("--index", required=True, help="frame index CSV (frame_index, frame_time, tracker_time, status)")
+    sp.set_defaults(func=_sync_pair)
+
+    vid = sub.add_parser("video", help="video tools")
+    vsub = vid.add_subparsers(dest="video_command", required=True, metavar="SUBCOMMAND")
+    de = vsub.add_parser("deinterlace", help="detect interlacing and deinterlace by line interpolation")
+    de.add_argument("source", help="image folder, video file, or .bag (with --topic)")
+    de.add_argument("--topic", help="image topic when SOURCE is a bag")
+    de.add_argument("--fps", type=float, help="frame rate (default: the video's, else 30)")
+    de.add_argument("--keep", choices=["top", "bottom"], default="top", help="field to keep (default top: even lines)")
+    de.add_argument("--split-fields", action="store_true", help="write both fields as frames at their own times")
+    de.add_argument("--bottom-first", action="store_true", help="the bottom field is exposed first")
+    de.add_argument("--detect-only", action="store_true", help="only report per-frame verdicts")
+    de.add_argument("--threshold", type=float, default=1.5, help="comb ratio above which a frame is interlaced")
+    de.add_argument("--out", required=True, help="output folder")
+    de.set_defaults(func=_video_deinterlace)
 
     demo = sub.add_parser("demo", help="run the sample evaluation and write a report")
     demo.add_argument("--out", default="out/demo", help="report folder (default: out/demo)")

@@ -25,3 +25,16 @@ class RegistrationError(AmbfppError):
 
 class CalibrationError(AmbfppError):
     """Data that cannot calibrate what was asked (too few poses, too little rotation, degenerate motion)."""
+
+
+class SyncError(AmbfppError):
+    """Streams that cannot be aligned in time or paired (too short an overlap, no motion, no clear peak)."""
+
+
+class AnalysisError(AmbfppError):
+    """A recording that cannot give the measurement asked for (no stationary segments, too few steps)."""
+
+
+class CameraError(AmbfppError):
+    """Images, boards or views that cannot calibrate a camera (board never found, too few views,
+    unreadable bag topic, inconsistent stereo pairs)."""
