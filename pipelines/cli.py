@@ -61,6 +61,31 @@ def _calibrate_pivot(args):
     print(f"wrote {path}")
 
 
+def _camera_options(args):
+    from .camera.calibrate import CalibrationOptions
+    return CalibrationOptions(fix_principal_point=args.fix_principal_point, fix_aspect=args.fix_aspect,
+                              model=args.model, optimize_target=args.optimize_target, reject_k=args.reject_k,
+                              refine_intrinsics=getattr(args, "refine_intrinsics", False),
+                              rectify_alpha=getattr(args, "alpha", -1.0))
+
+
+def _calibrate_camera(args):
+    from .camera.calibrate import calibrate_camera
+    res = calibrate_camera(args.images, args.board, _camera_options(args), out_dir=args.out, topic=args.topic,
+                           name=args.name, step=args.step)
+    print(res.summary())
+
+
+def _calibrate_stereo(args):
+    from .camera.calibrate import calibrate_stereo
+    if len(args.sources) not in (1, 2):
+        raise AmbfppError("calibrate stereo: give LEFT_DIR RIGHT_DIR, or one .bag with --left-topic/--right-topic")
+    left, right = (args.sources + [None])[:2]
+    res = calibrate_stereo(left, right, board=args.board, options=_camera_options(args), out_dir=args.out,
+                           left_topic=args.left_topic, right_topic=args.right_topic, max_dt=args.max_dt, step=args.step)
+    print(res.summary())
+
+
 def _analyze_chain(args):
     from .calibration.chain import analyze_chain, load_chain, write_chain_report
     chain = load_chain(args.chain)
@@ -165,6 +190,34 @@ def build_parser():
     piv.add_argument("--tool-frame", default="tool", help="name of the tool frame (default: tool)")
     piv.add_argument("-o", "--output", required=True, help="transform YAML T_tool_tip to write")
     piv.set_defaults(func=_calibrate_pivot)
+
+    def camera_options(p):
+        p.add_argument("--board", required=True, help="board YAML (chessboard or ChArUco)")
+        p.add_argument("--fix-principal-point", action="store_true", help="keep cx, cy at the image centre")
+        p.add_argument("--fix-aspect", action="store_true", help="keep fx / fy fixed (1)")
+        p.add_argument("--model", choices=["plumb_bob", "rational"], default="plumb_bob", help="distortion model")
+        p.add_argument("--optimize-target", action="store_true", help="also optimise the board geometry "
+                       "(cv2.calibrateCameraRO)")
+        p.add_argument("--reject-k", type=float, help="reject views whose RMS exceeds K × the median, recalibrate")
+        p.add_argument("--step", type=int, default=1, help="use every STEP-th image or message (default 1)")
+        p.add_argument("--out", required=True, help="output folder (YAMLs, report, overlays)")
+
+    cam = csub.add_parser("camera", help="mono camera calibration from board images")
+    cam.add_argument("images", help="folder of images, or a .bag with --topic")
+    cam.add_argument("--topic", help="image topic when IMAGES is a bag")
+    cam.add_argument("--name", default="camera", help="camera_name in the YAML (default: camera)")
+    camera_options(cam)
+    cam.set_defaults(func=_calibrate_camera)
+
+    st = csub.add_parser("stereo", help="stereo calibration and rectification from board image pairs")
+    st.add_argument("sources", nargs="+", metavar="SOURCE", help="LEFT_DIR RIGHT_DIR, or one .bag")
+    st.add_argument("--left-topic", help="left image topic (bag)")
+    st.add_argument("--right-topic", help="right image topic (bag)")
+    st.add_argument("--max-dt", type=float, default=0.005, help="bag pairs: largest stamp difference (default 5 ms)")
+    st.add_argument("--refine-intrinsics", action="store_true", help="refine the intrinsics in stereoCalibrate")
+    st.add_argument("--alpha", type=float, default=-1.0, help="stereoRectify alpha (default -1, OpenCV's)")
+    camera_options(st)
+    st.set_defaults(func=_calibrate_stereo)
 
     ana = sub.add_parser("analyze", help="error analysis of calibrated chains")
     asub = ana.add_subparsers(dest="analyze_command", required=True, metavar="SUBCOMMAND")

@@ -69,3 +69,22 @@ def test_register_phantom(tmp_path):
     assert "RMS distance" in p.stdout
     dt, dr = geometry.pose_error(read_transform_yaml(tmp_path / "T.yaml").matrix, T_TRUE)
     assert dt < 1e-4 and np.rad2deg(dr) < 0.1
+
+
+def test_calibrate_stereo_and_camera_on_real_pairs(shared_data, tmp_path):
+    from pipelines.camera.report import read_stereo_yaml
+    from pipelines.io import read_camera_yaml
+    (tmp_path / "board.yaml").write_text("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 1.0\nunits: m\n"
+                                         "subpix_window: 11\n")
+    d = shared_data / "stereo_opencv"
+    p = run("calibrate", "stereo", d / "left", d / "right", "--board", tmp_path / "board.yaml", "--out", tmp_path / "s")
+    assert "stereo: 13/13 pairs" in p.stdout
+    left = read_camera_yaml(tmp_path / "s" / "left.yaml")
+    assert abs(left.K[0, 0] - 536.07) < 0.01 and abs(left.K[1, 2] - 235.54) < 0.01     # plain OpenCV's figures
+    stereo = read_stereo_yaml(tmp_path / "s" / "stereo.yaml")
+    assert abs(stereo["baseline_m"] - 3.345) < 1e-3
+    p = run("calibrate", "camera", d / "left", "--board", tmp_path / "board.yaml", "--reject-k", "2",
+            "--name", "left", "--out", tmp_path / "m")
+    assert "rejected" in p.stdout and (tmp_path / "m" / "left.yaml").is_file()
+    p = run("calibrate", "camera", tmp_path, "--board", tmp_path / "board.yaml", "--out", tmp_path / "x", ok=False)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "no image files" in p.stderr

@@ -1,0 +1,233 @@
+"""ROS 1 bag reading with ``rosbags`` (no ROS installation needed).
+
+* Image topics (``sensor_msgs/Image``, ``sensor_msgs/CompressedImage``) → numpy images with their
+  header stamps (:func:`iter_images`, :func:`read_images`). Images come out in OpenCV's layout:
+  (H, W) for one channel, (H, W, 3) **BGR** or (H, W, 4) BGRA for colour; dtype uint8, uint16
+  or float32 as the encoding says (host byte order). Bayer images are demosaiced to BGR.
+* Pose topics (``geometry_msgs/PoseStamped``) → times (N,) s and poses (N, 4, 4) metres
+  (:func:`read_poses`). A message whose header stamp is 0 means "tool not visible" (the
+  Atracsys bridge behaviour): it is skipped and counted, never used as a pose.
+
+Times are header stamps in float64 seconds; the bag's own record times are kept beside them.
+A missing file, a file that is not a bag, an absent topic or a topic of another type raises
+:class:`FileFormatError` naming the bag.
+"""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry
+from .errors import FileFormatError, GeometryError
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+POSE_TYPES = ("geometry_msgs/msg/PoseStamped",)
+
+#: raw encodings: name → (numpy dtype, channels, OpenCV conversion to BGR or None)
+_ENCODINGS = {
+    "mono8": ("u1", 1, None), "8UC1": ("u1", 1, None), "mono16": ("u2", 1, None), "16UC1": ("u2", 1, None),
+    "bgr8": ("u1", 3, None), "8UC3": ("u1", 3, None), "rgb8": ("u1", 3, "COLOR_RGB2BGR"),
+    "bgra8": ("u1", 4, None), "8UC4": ("u1", 4, None), "rgba8": ("u1", 4, "COLOR_RGBA2BGRA"),
+    "bgr16": ("u2", 3, None), "rgb16": ("u2", 3, "COLOR_RGB2BGR"), "32FC1": ("f4", 1, None),
+    "bayer_rggb8": ("u1", 1, "COLOR_BayerRGGB2BGR"), "bayer_bggr8": ("u1", 1, "COLOR_BayerBGGR2BGR"),
+    "bayer_gbrg8": ("u1", 1, "COLOR_BayerGBRG2BGR"), "bayer_grbg8": ("u1", 1, "COLOR_BayerGRBG2BGR"),
+}
+
+
+@dataclass
+class TopicInfo:
+    """A topic of a bag: message type (rosbags name, e.g. ``sensor_msgs/msg/Image``) and count."""
+
+    msgtype: str
+    count: int
+
+
+@dataclass
+class StampedImage:
+    """One image message: ``t`` header stamp (s), ``image`` (see the module docstring),
+    ``frame_id``, ``encoding`` (raw encoding or compressed format), ``bag_time`` record time (s)."""
+
+    t: float
+    image: np.ndarray
+    frame_id: str
+    encoding: str
+    bag_time: float
+
+
+@dataclass
+class ImageSequence:
+    """All images of one topic: ``times`` (N,) header stamps (s), ``images`` list of N arrays,
+    ``frame_id``, ``encodings`` (N,) and ``bag_times`` (N,) record times (s)."""
+
+    times: np.ndarray
+    images: list
+    frame_id: str
+    encodings: list
+    bag_times: np.ndarray
+
+    def __len__(self):
+        return len(self.images)
+
+
+@dataclass
+class PoseSequence:
+    """The visible poses of a PoseStamped topic: ``times`` (N,) header stamps (s), ``T`` (N, 4, 4)
+    metres (``T_frame_id_tool``), ``frame_id``; ``n_hidden``: messages with stamp 0 (tool not
+    visible) left out; ``invalid``: (bag time, reason) of messages left out because their pose
+    was not valid (NaN, non-unit quaternion); ``n_messages``: all messages on the topic."""
+
+    times: np.ndarray
+    T: np.ndarray
+    frame_id: str
+    n_hidden: int
+    n_messages: int
+    invalid: list = field(default_factory=list)
+
+    def __len__(self):
+        return len(self.times)
+
+
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS1_NOETIC)
+
+
+def _open(path):
+    from rosbags.rosbag1 import Reader, ReaderError
+    path = Path(path)
+    if not path.is_file():
+        raise FileFormatError(path, None, "no such bag file")
+    reader = Reader(path)
+    try:
+        reader.open()
+    except ReaderError as e:
+        raise FileFormatError(path, None, f"not a readable ROS 1 bag ({e})") from None
+    return reader
+
+
+def bag_topics(path):
+    """Topics of a ROS 1 bag: topic → :class:`TopicInfo` (message type, message count)."""
+    reader = _open(path)
+    try:
+        out = {}
+        for c in reader.connections:
+            info = out.setdefault(c.topic, TopicInfo(c.msgtype, 0))
+            info.count += c.msgcount
+        return out
+    finally:
+        reader.close()
+
+
+def _messages(path, topic, allowed):
+    """Yield (msgtype, bag time s, deserialised message) of ``topic``, checking its type."""
+    reader = _open(path)
+    try:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            topics = sorted({c.topic for c in reader.connections})
+            raise FileFormatError(path, None, f"topic {topic!r} is not in the bag (topics: {', '.join(topics) or 'none'})")
+        bad = {c.msgtype for c in conns} - set(allowed)
+        if bad:
+            raise FileFormatError(path, None, f"topic {topic!r} has type {', '.join(sorted(bad))}, "
+                                  f"expected {' or '.join(allowed)}")
+        ts = _typestore()
+        for conn, stamp_ns, raw in reader.messages(connections=conns):
+            yield conn.msgtype, stamp_ns * 1e-9, ts.deserialize_ros1(raw, conn.msgtype)
+    finally:
+        reader.close()
+
+
+def stamp_seconds(header):
+    """Header stamp as float64 seconds."""
+    return header.stamp.sec + header.stamp.nanosec * 1e-9
+
+
+def decode_image_message(msg, msgtype):
+    """A deserialised ``sensor_msgs/Image`` or ``CompressedImage`` → (numpy image, encoding).
+
+    Raw images honour ``step`` (row padding) and ``is_bigendian``; the encodings handled are
+    those of :data:`_ENCODINGS` (mono8/16, bgr8, rgb8, bgra8, rgba8, 8UC1/3/4, 16UC1, bgr16,
+    rgb16, 32FC1, bayer_*8). Compressed images are decoded with ``cv2.imdecode`` (JPEG, PNG, …);
+    ``compressedDepth`` is not handled. Raises ValueError on an unknown encoding or a data size
+    that does not fit the header.
+    """
+    import cv2
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if msgtype == "sensor_msgs/msg/CompressedImage":
+        if "compressedDepth" in msg.format:
+            raise ValueError(f"compressed format {msg.format!r} (compressedDepth) is not handled")
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError(f"compressed image ({msg.format!r}, {data.size} bytes) does not decode")
+        return img, msg.format
+    enc = msg.encoding
+    if enc not in _ENCODINGS:
+        raise ValueError(f"image encoding {enc!r} is not handled (known: {', '.join(_ENCODINGS)})")
+    kind, channels, conversion = _ENCODINGS[enc]
+    dtype = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
+    h, w = int(msg.height), int(msg.width)
+    row = w * channels * dtype.itemsize
+    if msg.step < row or data.size < h * msg.step:
+        raise ValueError(f"{enc} {w}×{h}: step {msg.step} and {data.size} data bytes do not hold the image")
+    rows = data[:h * msg.step].reshape(h, msg.step)[:, :row]
+    img = np.ascontiguousarray(rows).view(dtype).reshape((h, w) if channels == 1 else (h, w, channels))
+    img = img.astype(dtype.newbyteorder("="), copy=False)
+    if conversion is not None:
+        img = cv2.cvtColor(img, getattr(cv2, conversion))
+    return img, enc
+
+
+def iter_images(path, topic, step=1):
+    """Yield :class:`StampedImage` for every ``step``-th message of an image topic, in bag
+    order. A message that does not decode raises FileFormatError naming its stamp."""
+    if int(step) < 1:
+        raise ValueError(f"step must be ≥ 1, got {step}")
+    for k, (msgtype, bag_time, msg) in enumerate(_messages(path, topic, IMAGE_TYPES)):
+        if k % int(step):
+            continue
+        t = stamp_seconds(msg.header)
+        try:
+            img, enc = decode_image_message(msg, msgtype)
+        except ValueError as e:
+            raise FileFormatError(path, None, f"{topic} message at {t:.6f} s: {e}") from None
+        yield StampedImage(t=t, image=img, frame_id=msg.header.frame_id, encoding=enc, bag_time=bag_time)
+
+
+def read_images(path, topic, step=1):
+    """All (every ``step``-th) images of an image topic as an :class:`ImageSequence`."""
+    items = list(iter_images(path, topic, step))
+    return ImageSequence(times=np.array([m.t for m in items]), images=[m.image for m in items],
+                         frame_id=items[0].frame_id if items else "", encodings=[m.encoding for m in items],
+                         bag_times=np.array([m.bag_time for m in items]))
+
+
+def read_poses(path, topic):
+    """Visible poses of a ``geometry_msgs/PoseStamped`` topic as a :class:`PoseSequence`.
+
+    Messages with header stamp 0 (tool hidden) are skipped and counted in ``n_hidden``; a
+    message whose position or quaternion is not finite or whose quaternion is not unit
+    (|‖q‖ − 1| above :data:`pipelines.geometry.QUATERNION_TOL`) is skipped and listed in
+    ``invalid``. Poses keep bag order.
+    """
+    times, poses, invalid = [], [], []
+    n_hidden = n = 0
+    frame_id = ""
+    for _, bag_time, msg in _messages(path, topic, POSE_TYPES):
+        n += 1
+        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+            n_hidden += 1
+            continue
+        p, q = msg.pose.position, msg.pose.orientation
+        try:
+            T = geometry.pose_to_transform([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+            if not np.all(np.isfinite(T)):
+                raise GeometryError("position is not finite")
+        except GeometryError as e:
+            invalid.append((bag_time, str(e)))
+            continue
+        frame_id = frame_id or msg.header.frame_id
+        times.append(stamp_seconds(msg.header))
+        poses.append(T)
+    return PoseSequence(times=np.array(times, dtype=np.float64), T=np.array(poses).reshape(-1, 4, 4),
+                        frame_id=frame_id, n_hidden=n_hidden, n_messages=n, invalid=invalid)

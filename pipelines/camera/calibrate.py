@@ -1,0 +1,665 @@
+"""Mono and stereo calibration of a camera (a surgical stereo microscope) from board views.
+
+Mono (:func:`calibrate_mono`): Zhang's method as OpenCV implements it (``cv2.calibrateCamera``:
+closed-form initialisation from the board homographies, then Levenberg–Marquardt on the
+reprojection error; Zhang, "A flexible new technique for camera calibration", IEEE TPAMI 22(11),
+2000), with options:
+
+* ``fix_principal_point``: (cx, cy) stays at the image centre (CALIB_FIX_PRINCIPAL_POINT);
+* ``fix_aspect``: fx / fy stays ``aspect_ratio`` (1 by default; CALIB_FIX_ASPECT_RATIO);
+* ``model``: ``plumb_bob`` (k1 k2 p1 p2 k3) or ``rational`` (k1 k2 p1 p2 k3 k4 k5 k6,
+  CALIB_RATIONAL_MODEL; ROS ``rational_polynomial``);
+* ``optimize_target``: the board's corner positions are estimated too, apart from three
+  fixed points (``cv2.calibrateCameraRO``, the object-releasing method of Strobl and Hirzinger,
+  "More accurate pinhole camera calibration with imperfect planar target", ICCV Workshops
+  2011); it needs full views of the board;
+* ``reject_k``: views whose RMS reprojection error exceeds ``reject_k`` × the median view
+  RMS are dropped and the camera recalibrated, until no view exceeds the bound (or
+  ``max_rejection_rounds``, or dropping would leave fewer than ``min_views``).
+
+With the default options (no fixing, plumb_bob, no target optimisation, no rejection) the
+result is exactly plain ``cv2.calibrateCamera`` with flags 0 on the same detections.
+
+Stereo (:func:`calibrate_stereo_pair`): ``cv2.stereoCalibrate`` from the mono intrinsics
+(CALIB_FIX_INTRINSIC; ``refine_intrinsics`` lets it refine them jointly, with the mono
+options' constraints), on the corners both cameras see, with the same view rejection on the
+per-pair RMS; then ``cv2.stereoRectify`` (CALIB_ZERO_DISPARITY, ``rectify_alpha``). Figures:
+
+* epipolar error before rectification: for each corner seen in both images, the mean of the
+  distance of the right point to the epipolar line ``F x_left`` and of the left point to
+  ``Fᵀ x_right``, on undistorted pixel coordinates (``cv2.undistortPoints`` with ``P = K``);
+* after rectification: ``|y_left − y_right|`` of the rectified corners (R1/P1, R2/P2);
+* the 6×6 covariance of ``T_left_right`` (toolkit perturbation [δt, δφ] in the left camera
+  frame) by Gauss–Newton on the stereo reprojection error with the board poses marginalised
+  (Schur complement), conditional on the intrinsics (:func:`extrinsic_covariance`).
+
+Lengths are in the board's units converted to metres (:class:`Board`), so ``T`` and the
+baseline are metres. ``R, T`` follow OpenCV: ``p_right = R p_left + T``, i.e.
+``T_right_left = [R | T]``.
+"""
+
+import warnings
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .. import geometry
+from ..errors import CameraError
+from ..io import CameraModel
+
+#: calibration models: option name → (ROS distortion_model, number of coefficients)
+MODELS = {"plumb_bob": ("plumb_bob", 5), "rational": ("rational_polynomial", 8)}
+#: fewest views a calibration accepts (Zhang 2000: three views of a plane fix the five intrinsics)
+MIN_VIEWS = 3
+#: fewest corners a stereo pair must share
+MIN_STEREO_POINTS = 6
+_INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+
+
+@dataclass
+class CalibrationOptions:
+    """Options of mono and stereo calibration (see the module docstring). The defaults give
+    plain OpenCV (flags 0, CALIB_FIX_INTRINSIC for stereo, stereoRectify's alpha −1)."""
+
+    fix_principal_point: bool = False
+    fix_aspect: bool = False
+    aspect_ratio: float = 1.0
+    model: str = "plumb_bob"
+    optimize_target: bool = False
+    reject_k: float = None
+    max_rejection_rounds: int = 10
+    min_views: int = MIN_VIEWS
+    refine_intrinsics: bool = False
+    rectify_alpha: float = -1.0
+
+    def __post_init__(self):
+        problems = []
+        if self.model not in MODELS:
+            problems.append(f"model must be one of {list(MODELS)}, got {self.model!r}")
+        if not (np.isfinite(self.aspect_ratio) and self.aspect_ratio > 0):
+            problems.append(f"aspect_ratio must be positive, got {self.aspect_ratio}")
+        if self.reject_k is not None and not (np.isfinite(self.reject_k) and self.reject_k > 1):
+            problems.append(f"reject_k must be > 1 (a multiple of the median view RMS), got {self.reject_k}")
+        if int(self.min_views) < MIN_VIEWS:
+            problems.append(f"min_views must be ≥ {MIN_VIEWS}, got {self.min_views}")
+        if not (self.rectify_alpha == -1 or 0 <= self.rectify_alpha <= 1):
+            problems.append(f"rectify_alpha must be -1 (OpenCV's default) or in [0, 1], got {self.rectify_alpha}")
+        if problems:
+            raise CameraError("calibration options: " + "; ".join(problems))
+
+    @property
+    def flags(self):
+        """OpenCV calibration flags of these options."""
+        import cv2
+        f = 0
+        if self.fix_principal_point:
+            f |= cv2.CALIB_FIX_PRINCIPAL_POINT
+        if self.fix_aspect:
+            f |= cv2.CALIB_FIX_ASPECT_RATIO
+        if self.model == "rational":
+            f |= cv2.CALIB_RATIONAL_MODEL
+        return f
+
+
+@dataclass
+class MonoCalibration:
+    """Result of :func:`calibrate_mono`.
+
+    camera: :class:`CameraModel` (R = I, P = [K | 0]). rms: overall RMS reprojection error (px)
+    of the views used. view_names (N,): the views that showed the board; used (N,) bool: kept
+    after rejection; per_view_rms (N,) px with the final model (a rejected view is re-posed with
+    solvePnP); T_cam_board (N, 4, 4). rejected: one dict per rejected view (name, rms_px,
+    threshold_px, round). rounds: one dict per calibration round (n_views, rms_px,
+    median_view_rms_px). std_intrinsics: OpenCV's standard deviations (fx, fy, cx, cy, k1…).
+    object_points: the refined board corners (n, 3) m with ``optimize_target``, else None.
+    n_points: corners used. image_points, view_object_points, view_ids: per view (N) the
+    corners (n_i, 2) px, their board points (n_i, 3) m and ids, for later use (hand-eye, …).
+    """
+
+    camera: CameraModel
+    rms: float
+    view_names: list
+    used: np.ndarray
+    per_view_rms: np.ndarray
+    T_cam_board: np.ndarray
+    rejected: list
+    rounds: list
+    std_intrinsics: dict
+    object_points: np.ndarray
+    n_points: int
+    options: CalibrationOptions
+    image_points: list = field(default_factory=list, repr=False)
+    view_object_points: list = field(default_factory=list, repr=False)
+    view_ids: list = field(default_factory=list, repr=False)
+
+
+@dataclass
+class StereoCalibration:
+    """Result of :func:`calibrate_stereo_pair`.
+
+    left, right: :class:`CameraModel` with the stereoCalibrate intrinsics and the rectification
+    R1/P1, R2/P2. R (3, 3), T (3,) m: ``p_right = R p_left + T``; E, F (3, 3); baseline (m);
+    R1, R2 (3, 3), P1, P2 (3, 4), Q (4, 4) from stereoRectify. rms: stereo RMS (px).
+    pair_names (M,): "left + right" names of the pairs with a common board; used (M,) bool;
+    per_pair_rms (M, 2) px (left, right) from stereoCalibrate for the used pairs (NaN for
+    rejected ones). rejected, rounds: as in :class:`MonoCalibration`. epipolar_px,
+    rectified_dy_px: per-corner errors of the used pairs (see the module docstring);
+    epipolar_pair_px, rectified_dy_pair_px (M,): their means per pair (NaN where unused).
+    covariance (6, 6): of T_left_right ([δt, δφ], left frame); sigma_px: the noise σ behind it.
+    flipped: names of pairs whose right chessboard ordering was reversed to match the left.
+    """
+
+    left: CameraModel
+    right: CameraModel
+    R: np.ndarray
+    T: np.ndarray
+    E: np.ndarray
+    F: np.ndarray
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+    rms: float
+    pair_names: list
+    used: np.ndarray
+    per_pair_rms: np.ndarray
+    rejected: list
+    rounds: list
+    epipolar_px: np.ndarray
+    rectified_dy_px: np.ndarray
+    epipolar_pair_px: np.ndarray
+    rectified_dy_pair_px: np.ndarray
+    covariance: np.ndarray
+    sigma_px: float
+    n_points: int
+    flipped: list
+    options: CalibrationOptions
+
+    @property
+    def baseline(self):
+        return float(np.linalg.norm(self.T))
+
+    @property
+    def T_right_left(self):
+        return geometry.make_transform(self.R, self.T)
+
+    @property
+    def T_left_right(self):
+        return geometry.invert_transform(self.T_right_left)
+
+
+# --------------------------------------------------------------------------- helpers
+def _pose(rvec, tvec):
+    import cv2
+    return geometry.make_transform(cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3))[0],
+                                   np.asarray(tvec, dtype=np.float64).reshape(3))
+
+
+def _project(obj, T, K, dist):
+    import cv2
+    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    return cv2.projectPoints(np.asarray(obj, dtype=np.float64), rvec, T[:3, 3], K, dist)[0].reshape(-1, 2)
+
+
+def reprojection_rms(object_points, image_points, K, dist, T_cam_board):
+    """RMS (px) over the points of one view of the distance between ``image_points`` (n, 2)
+    and the projection of ``object_points`` (n, 3) m under pose ``T_cam_board`` and (K, dist).
+    (OpenCV's per-view error: sqrt(Σ‖e‖² / n).)"""
+    e = _project(object_points, T_cam_board, K, dist) - np.asarray(image_points, dtype=np.float64)
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def views_to_reject(per_view_rms, k):
+    """Mask (N,) of views whose RMS exceeds ``k`` × the median of ``per_view_rms`` (N,), and
+    that bound (px)."""
+    e = np.asarray(per_view_rms, dtype=np.float64)
+    bound = float(k * np.median(e))
+    return e > bound, bound
+
+
+def _std_dict(std, n_dist):
+    s = np.asarray(std, dtype=np.float64).ravel()
+    return {name: float(s[i]) for i, name in enumerate(_INTRINSIC_NAMES[:4 + n_dist])}
+
+
+def _check_min_views(n, options, what):
+    if n < options.min_views:
+        raise CameraError(f"{what}: {n} usable view(s), need at least {options.min_views}")
+
+
+# --------------------------------------------------------------------------- mono
+def _calibrate_once(obj, img, image_size, options, fixed_point):
+    """One OpenCV calibration of the given views; returns (rms, K, dist, poses, std, obj_refined)."""
+    import cv2
+    w, h = image_size
+    K0 = np.array([[options.aspect_ratio, 0, (w - 1) / 2], [0, 1.0, (h - 1) / 2], [0, 0, 1]])
+    n_dist = MODELS[options.model][1]
+    obj32 = [np.asarray(o, dtype=np.float32) for o in obj]
+    img32 = [np.asarray(p, dtype=np.float32).reshape(-1, 1, 2) for p in img]
+    try:
+        if fixed_point is not None:
+            rms, K, dist, rvecs, tvecs, new_obj, std, _, _, _ = cv2.calibrateCameraROExtended(
+                obj32, img32, image_size, fixed_point, K0, np.zeros(n_dist), flags=options.flags)
+            new_obj = np.asarray(new_obj, dtype=np.float64).reshape(-1, 3)
+        else:
+            rms, K, dist, rvecs, tvecs, std, _, _ = cv2.calibrateCameraExtended(
+                obj32, img32, image_size, K0, np.zeros(n_dist), flags=options.flags)
+            new_obj = None
+    except cv2.error as e:
+        raise CameraError(f"OpenCV calibration failed on {len(obj)} views: {str(e).strip().splitlines()[-1]}") from None
+    poses = np.array([_pose(r, t) for r, t in zip(rvecs, tvecs)])
+    return float(rms), K, np.asarray(dist, dtype=np.float64).ravel()[:n_dist], poses, _std_dict(std, n_dist), new_obj
+
+
+def calibrate_mono(detections, options=None, name="camera"):
+    """Calibrate one camera from its board detections (method and options in the module docstring).
+
+    detections: :class:`pipelines.camera.detect.DetectionSet`. Returns :class:`MonoCalibration`.
+    Raises CameraError when no view shows the board, when fewer than ``options.min_views``
+    views do, and (``optimize_target``) when fewer than that many views show the whole board.
+    """
+    options = options or CalibrationOptions()
+    board = detections.board
+    found = detections.found
+    if not found:
+        reasons = sorted({d.warning for d in detections.detections if d.warning})
+        raise CameraError(f"{name}: the {board.kind} ({board.corner_grid[0]}×{board.corner_grid[1]} corners) "
+                          f"is not found in any of the {len(detections)} views ({'; '.join(reasons)})")
+    fixed_point = None
+    if options.optimize_target:
+        full = [d for d in found if d.n_corners == board.n_corners]
+        if len(full) < len(found):
+            from .detect import CameraWarning
+            warnings.warn(f"{name}: optimize_target uses the {len(full)} views that show the whole board; "
+                          f"{len(found) - len(full)} partial views left out", CameraWarning, stacklevel=2)
+        found = full
+        fixed_point = board.fixed_point_index
+    _check_min_views(len(found), options, f"{name}: {len(detections)} images, board found in {len(found)}")
+    obj = [d.object_points for d in found]
+    img = [d.corners for d in found]
+    used = np.ones(len(found), dtype=bool)
+    rejected, rounds = [], []
+    while True:
+        idx = np.flatnonzero(used)
+        rms, K, dist, poses, std, new_obj = _calibrate_once([obj[i] for i in idx], [img[i] for i in idx],
+                                                            detections.image_size, options, fixed_point)
+        view_obj = [new_obj if new_obj is not None else obj[i] for i in idx]
+        errs = np.array([reprojection_rms(o, img[i], K, dist, T) for o, i, T in zip(view_obj, idx, poses)])
+        rounds.append({"n_views": int(len(idx)), "rms_px": rms, "median_view_rms_px": float(np.median(errs))})
+        if options.reject_k is None or len(rounds) > options.max_rejection_rounds:
+            break
+        bad, bound = views_to_reject(errs, options.reject_k)
+        if not bad.any():
+            break
+        if len(idx) - bad.sum() < options.min_views:
+            rounds[-1]["note"] = f"stopped: rejecting {int(bad.sum())} more would leave < {options.min_views} views"
+            break
+        for i, e in zip(idx[bad], errs[bad]):
+            rejected.append({"name": found[i].name, "rms_px": float(e), "threshold_px": bound, "round": len(rounds)})
+        used[idx[bad]] = False
+    # final per-view figures for every view, rejected ones re-posed with the final model
+    import cv2
+    T_all = np.zeros((len(found), 4, 4))
+    T_all[used] = poses
+    per_view = np.zeros(len(found))
+    per_view[used] = errs
+    ref_obj = new_obj
+    for i in np.flatnonzero(~used):
+        o = ref_obj if ref_obj is not None else obj[i]
+        _, rvec, tvec = cv2.solvePnP(np.asarray(o, dtype=np.float64), img[i], K, dist)
+        T_all[i] = _pose(rvec, tvec)
+        per_view[i] = reprojection_rms(o, img[i], K, dist, T_all[i])
+    camera = CameraModel(K=K, dist=dist, width=detections.image_size[0], height=detections.image_size[1],
+                         name=name, distortion_model=MODELS[options.model][0])
+    return MonoCalibration(camera=camera, rms=rms, view_names=[d.name for d in found], used=used,
+                           per_view_rms=per_view, T_cam_board=T_all, rejected=rejected, rounds=rounds,
+                           std_intrinsics=std, object_points=new_obj,
+                           n_points=int(sum(len(img[i]) for i in np.flatnonzero(used))), options=options,
+                           image_points=img, view_object_points=obj, view_ids=[d.ids for d in found])
+
+
+# --------------------------------------------------------------------------- stereo
+def _common_corners(det_left, det_right):
+    """(object points, left px, right px) of the corner ids both detections hold."""
+    _, il, ir = np.intersect1d(det_left.ids, det_right.ids, return_indices=True)
+    return det_left.object_points[il], det_left.corners[il], det_right.corners[ir]
+
+
+def align_chessboard_orderings(obj, img_left, img_right, K_left, dist_left, K_right, dist_right):
+    """Make the chessboard corner order agree between the cameras of each pair.
+
+    A chessboard's corners can be reported in reverse order (the board turned by 180° in its
+    plane) by one camera and not by the other. For each pair the board pose is solved in both
+    cameras (solvePnP) and the relative rotation R_right_left compared with the one most pairs
+    agree on; a pair more than 90° away whose reversed right ordering agrees is reversed.
+    Returns (img_right with reversed entries, indices of the reversed pairs).
+    """
+    import cv2
+
+    def rel(o, a, b):
+        _, rl, tl = cv2.solvePnP(o, a, K_left, dist_left)
+        _, rr, tr = cv2.solvePnP(o, b, K_right, dist_right)
+        return _pose(rr, tr) @ geometry.invert_transform(_pose(rl, tl))
+
+    Rs = np.array([rel(o, a, b)[:3, :3] for o, a, b in zip(obj, img_left, img_right)])
+    ang = np.degrees(geometry.rotation_angle(Rs[:, None] @ np.swapaxes(Rs[None], -1, -2)))
+    ref = Rs[np.argmax((ang < 20).sum(axis=1))]
+    out, flipped = list(img_right), []
+    for i, R in enumerate(Rs):
+        if np.degrees(geometry.rotation_angle(R @ ref.T)) > 90:
+            R_rev = rel(obj[i], img_left[i], img_right[i][::-1])[:3, :3]
+            if np.degrees(geometry.rotation_angle(R_rev @ ref.T)) < 20:
+                out[i] = img_right[i][::-1].copy()
+                flipped.append(i)
+    return out, flipped
+
+
+def stereo_epipolar_errors(img_left, img_right, left, right, F, R1, R2, P1, P2):
+    """Per-corner epipolar errors of matched corners (lists of (n_i, 2) px arrays).
+
+    Returns (before (Σn,), after (Σn,)) px: before rectification, the mean of the distances of
+    each undistorted point to the epipolar line of its partner (via F, both directions);
+    after, ``|y_left − y_right|`` of the rectified points. ``left``/``right``: CameraModel with
+    the intrinsics used.
+    """
+    import cv2
+    xl = np.vstack(img_left).reshape(-1, 1, 2).astype(np.float64)
+    xr = np.vstack(img_right).reshape(-1, 1, 2).astype(np.float64)
+    ul = cv2.undistortPoints(xl, left.K, left.dist, P=left.K).reshape(-1, 2)
+    ur = cv2.undistortPoints(xr, right.K, right.dist, P=right.K).reshape(-1, 2)
+    hl, hr = np.column_stack([ul, np.ones(len(ul))]), np.column_stack([ur, np.ones(len(ur))])
+    line_r = hl @ F.T          # epipolar lines in the right image, F x_left
+    line_l = hr @ F            # in the left image, Fᵀ x_right
+    d_r = np.abs(np.sum(line_r * hr, axis=1)) / np.hypot(line_r[:, 0], line_r[:, 1])
+    d_l = np.abs(np.sum(line_l * hl, axis=1)) / np.hypot(line_l[:, 0], line_l[:, 1])
+    rl = cv2.undistortPoints(xl, left.K, left.dist, R=R1, P=P1).reshape(-1, 2)
+    rr = cv2.undistortPoints(xr, right.K, right.dist, R=R2, P=P2).reshape(-1, 2)
+    return 0.5 * (d_l + d_r), np.abs(rl[:, 1] - rr[:, 1])
+
+
+def extrinsic_covariance(obj, img_left, img_right, left, right, T_left_right, T_left_board):
+    """Covariance (6, 6) of the stereo extrinsic ``T_left_right`` and the noise σ (px).
+
+    Gauss–Newton on the stereo reprojection residuals r_i (left and right corners of every
+    pair i) with parameters [δ_e, δ_1 … δ_N]: δ_e perturbs T_left_right, δ_i the board pose
+    T_left_board_i (toolkit convention [δt, δφ], parent frame). Jacobians by central
+    differences; the board poses are marginalised with the Schur complement,
+    ``Cov = σ² (H_ee − Σ_i H_ei H_ii⁻¹ H_ie)⁻¹`` with σ² = Σ‖r‖² / (m − 6 − 6N) (Hartley and
+    Zisserman, *Multiple View Geometry*, 2nd ed., §A6.3, sparse Levenberg–Marquardt).
+    Intrinsics are held at their values (the covariance is conditional on them).
+    """
+    def residuals(i, T_lr, T_lb):
+        rl = _project(obj[i], T_lb, left.K, left.dist) - img_left[i]
+        rr = _project(obj[i], geometry.invert_transform(T_lr) @ T_lb, right.K, right.dist) - img_right[i]
+        return np.concatenate([rl.ravel(), rr.ravel()])
+
+    def jac(f, T, step_t):
+        cols = []
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = step_t if k < 3 else 1e-6
+            cols.append((f(geometry.perturb(T, d)) - f(geometry.perturb(T, -d))) / (2 * d[k]))
+        return np.column_stack(cols)
+
+    n = len(obj)
+    H_ee = np.zeros((6, 6))
+    ssr, m = 0.0, 0
+    step_e = 1e-6 * max(np.linalg.norm(T_left_right[:3, 3]), 1e-6)
+    for i in range(n):
+        step_b = 1e-6 * max(np.linalg.norm(T_left_board[i][:3, 3]), 1e-6)
+        r = residuals(i, T_left_right, T_left_board[i])
+        J_e = jac(lambda T: residuals(i, T, T_left_board[i]), T_left_right, step_e)
+        J_i = jac(lambda T: residuals(i, T_left_right, T), T_left_board[i], step_b)
+        H_ei = J_e.T @ J_i
+        H_ee += J_e.T @ J_e - H_ei @ np.linalg.solve(J_i.T @ J_i, H_ei.T)
+        ssr += float(r @ r)
+        m += r.size
+    dof = m - 6 - 6 * n
+    sigma2 = ssr / dof if dof > 0 else float("nan")
+    return sigma2 * np.linalg.inv(H_ee), float(np.sqrt(sigma2))
+
+
+def calibrate_stereo_pair(det_left, det_right, mono_left, mono_right, options=None):
+    """Stereo calibration of two calibrated cameras from paired detections.
+
+    det_left, det_right: :class:`DetectionSet` of the same pairs (entry i of both is pair i);
+    mono_left, mono_right: their :class:`MonoCalibration`. Pairs where both cameras found the
+    board, that both mono calibrations kept, and that share at least :data:`MIN_STEREO_POINTS`
+    corners are used. Method in the module docstring. Returns :class:`StereoCalibration`;
+    raises CameraError when fewer than ``options.min_views`` pairs remain.
+    """
+    import cv2
+    options = options or CalibrationOptions()
+    if len(det_left) != len(det_right):
+        raise CameraError(f"{len(det_left)} left and {len(det_right)} right detections: pairs must align")
+    if det_left.image_size != det_right.image_size:
+        raise CameraError(f"left images are {det_left.image_size}, right images {det_right.image_size}: "
+                          "stereoRectify needs one image size")
+    kept_l = {n for n, u in zip(mono_left.view_names, mono_left.used) if u}
+    kept_r = {n for n, u in zip(mono_right.view_names, mono_right.used) if u}
+    names, obj, img_l, img_r = [], [], [], []
+    for dl, dr in zip(det_left.detections, det_right.detections):
+        if not (dl.found and dr.found and dl.name in kept_l and dr.name in kept_r):
+            continue
+        o, a, b = _common_corners(dl, dr)
+        if len(o) >= MIN_STEREO_POINTS:
+            names.append(f"{dl.name} + {dr.name}")
+            obj.append(o)
+            img_l.append(a)
+            img_r.append(b)
+    _check_min_views(len(names), options, f"stereo: {len(det_left)} pairs, board found in both images of {len(names)}")
+    cam_l, cam_r = mono_left.camera, mono_right.camera
+    flipped = []
+    if det_left.board.kind == "chessboard":
+        img_r, flipped_idx = align_chessboard_orderings(obj, img_l, img_r, cam_l.K, cam_l.dist, cam_r.K, cam_r.dist)
+        flipped = [names[i] for i in flipped_idx]
+    if options.optimize_target and mono_left.object_points is not None:
+        obj = [mono_left.object_points if len(o) == len(mono_left.object_points) else o for o in obj]
+    # the model flag must be passed even with fixed intrinsics: without CALIB_RATIONAL_MODEL
+    # stereoCalibrate drops k4..k6 of an 8-coefficient model
+    flags = options.flags | (cv2.CALIB_USE_INTRINSIC_GUESS if options.refine_intrinsics else cv2.CALIB_FIX_INTRINSIC)
+    used = np.ones(len(names), dtype=bool)
+    rejected, rounds = [], []
+    while True:
+        idx = np.flatnonzero(used)
+        try:
+            rms, K1, D1, K2, D2, R, T, E, F, rvecs, tvecs, per_view = cv2.stereoCalibrateExtended(
+                [np.asarray(obj[i], np.float32) for i in idx], [np.asarray(img_l[i], np.float32) for i in idx],
+                [np.asarray(img_r[i], np.float32) for i in idx], cam_l.K, cam_l.dist, cam_r.K, cam_r.dist,
+                det_left.image_size, None, None, flags=flags)
+        except cv2.error as e:
+            raise CameraError(f"cv2.stereoCalibrate failed on {len(idx)} pairs: {str(e).strip().splitlines()[-1]}") from None
+        per_view = np.asarray(per_view).reshape(-1, 2)
+        pair_rms = np.sqrt(np.mean(per_view ** 2, axis=1))
+        rounds.append({"n_views": int(len(idx)), "rms_px": float(rms), "median_view_rms_px": float(np.median(pair_rms))})
+        if options.reject_k is None or len(rounds) > options.max_rejection_rounds:
+            break
+        bad, bound = views_to_reject(pair_rms, options.reject_k)
+        if not bad.any():
+            break
+        if len(idx) - bad.sum() < options.min_views:
+            rounds[-1]["note"] = f"stopped: rejecting {int(bad.sum())} more would leave < {options.min_views} pairs"
+            break
+        for i, e in zip(idx[bad], pair_rms[bad]):
+            rejected.append({"name": names[i], "rms_px": float(e), "threshold_px": bound, "round": len(rounds)})
+        used[idx[bad]] = False
+    n_dist = cam_l.dist.size
+    left = replace(cam_l, K=K1, dist=np.asarray(D1).ravel()[:n_dist])
+    right = replace(cam_r, K=K2, dist=np.asarray(D2).ravel()[:n_dist])
+    T = np.asarray(T, dtype=np.float64).ravel()
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, det_left.image_size, R, T.reshape(3, 1),
+                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=options.rectify_alpha)
+    left = replace(left, R=R1, P=P1)
+    right = replace(right, R=R2, P=P2)
+    idx = np.flatnonzero(used)
+    epi, dy = stereo_epipolar_errors([img_l[i] for i in idx], [img_r[i] for i in idx], left, right, F, R1, R2, P1, P2)
+    counts = np.array([len(img_l[i]) for i in idx])
+    splits = np.cumsum(counts)[:-1]
+    epi_pair = np.full(len(names), np.nan)
+    dy_pair = np.full(len(names), np.nan)
+    epi_pair[idx] = [e.mean() for e in np.split(epi, splits)]
+    dy_pair[idx] = [e.mean() for e in np.split(dy, splits)]
+    per_pair = np.full((len(names), 2), np.nan)
+    per_pair[idx] = per_view
+    T_right_left = geometry.make_transform(geometry.nearest_rotation(R), T)
+    T_left_board = [_pose(r, t) for r, t in zip(rvecs, tvecs)]
+    cov, sigma = extrinsic_covariance([obj[i] for i in idx], [img_l[i] for i in idx], [img_r[i] for i in idx],
+                                      left, right, geometry.invert_transform(T_right_left), T_left_board)
+    return StereoCalibration(left=left, right=right, R=np.asarray(R), T=T, E=np.asarray(E), F=np.asarray(F), R1=R1,
+                             R2=R2, P1=P1, P2=P2, Q=Q, rms=float(rms), pair_names=names, used=used,
+                             per_pair_rms=per_pair, rejected=rejected, rounds=rounds, epipolar_px=epi,
+                             rectified_dy_px=dy, epipolar_pair_px=epi_pair, rectified_dy_pair_px=dy_pair,
+                             covariance=cov, sigma_px=sigma, n_points=int(counts.sum()), flipped=flipped,
+                             options=options)
+
+
+# --------------------------------------------------------------------------- from images to files
+@dataclass
+class CameraCalibrationResult:
+    """What :func:`calibrate_camera` found and wrote: ``calibration`` (:class:`MonoCalibration`),
+    ``detections`` (:class:`DetectionSet`), ``files`` (name → path)."""
+
+    calibration: MonoCalibration
+    detections: object
+    files: dict
+
+    def summary(self):
+        """Lines for the command line."""
+        return "\n".join([_mono_summary(self.calibration, self.detections)]
+                         + [f"  warning: {w}" for w in self.detections.warnings]
+                         + [f"wrote {p}" for p in self.files.values()])
+
+
+@dataclass
+class StereoCalibrationResult:
+    """What :func:`calibrate_stereo` found and wrote: ``left``/``right`` (:class:`MonoCalibration`),
+    ``stereo`` (:class:`StereoCalibration`), their detections, the unmatched image names and
+    ``files`` (name → path)."""
+
+    left: MonoCalibration
+    right: MonoCalibration
+    stereo: StereoCalibration
+    detections_left: object
+    detections_right: object
+    unmatched_left: list
+    unmatched_right: list
+    files: dict
+
+    def summary(self):
+        """Lines for the command line."""
+        st = self.stereo
+        lines = [_mono_summary(self.left, self.detections_left, st.left, st.options.refine_intrinsics),
+                 _mono_summary(self.right, self.detections_right, st.right, st.options.refine_intrinsics),
+                 f"stereo: {int(st.used.sum())}/{len(st.pair_names)} pairs, RMS {st.rms:.4f} px, baseline "
+                 f"{st.baseline * 1e3:.4f} mm (σ {np.sqrt(np.trace(st.covariance[:3, :3])) * 1e3:.4f} mm); epipolar "
+                 f"{st.epipolar_px.mean():.4f} ± {st.epipolar_px.std():.4f} px before rectification, |Δy| "
+                 f"{st.rectified_dy_px.mean():.4f} ± {st.rectified_dy_px.std():.4f} px after"]
+        for side, names in (("left", self.unmatched_left), ("right", self.unmatched_right)):
+            if names:
+                lines.append(f"  unmatched {side} ({len(names)}): {', '.join(names[:10])}{' …' if len(names) > 10 else ''}")
+        lines += [f"  warning: {w}" for w in self.detections_left.warnings + self.detections_right.warnings]
+        lines += [f"  rejected pair {r['name']} (RMS {r['rms_px']:.3f} px)" for r in st.rejected]
+        return "\n".join(lines + [f"wrote {p}" for p in self.files.values()])
+
+
+def _mono_summary(cal, det, camera=None, refined=False):
+    K = (camera or cal.camera).K
+    rej = f", rejected {', '.join(r['name'] for r in cal.rejected)}" if cal.rejected else ""
+    return (f"{cal.camera.name}: board in {len(cal.view_names)}/{len(det)} images, {int(cal.used.sum())} used{rej}; "
+            f"mono RMS {cal.rms:.4f} px; {'stereo-refined ' if refined else ''}"
+            f"fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} cx {K[0, 2]:.2f} cy {K[1, 2]:.2f}")
+
+
+def _board(board):
+    from .board import Board, read_board_yaml
+    return board if isinstance(board, Board) else read_board_yaml(board)
+
+
+def calibrate_camera(images, board, options=None, out_dir=None, topic=None, name="camera", workers=2,
+                     progress=True, step=1):
+    """Calibrate one camera from images of a board and write the results.
+
+    images: a folder of images, a ROS 1 ``.bag`` (with ``topic``, or its only image topic),
+    image paths, or arrays. board: a :class:`Board` or a board YAML path. options:
+    :class:`CalibrationOptions`. out_dir: where to write ``{name}.yaml`` (ROS camera_calibration:
+    R = I, P = [K | 0]), ``report.md``, ``report.json``, ``per_view_errors.png`` and
+    ``overlays/{name}/*.jpg``; None writes nothing. step: use every step-th bag message.
+    Returns :class:`CameraCalibrationResult`.
+    """
+    from pathlib import Path
+    from ..io import write_camera_yaml
+    from .detect import detect_views
+    from .report import write_calibration_report
+    from .sources import resolve_views
+    board = _board(board)
+    options = options or CalibrationOptions()
+    views = resolve_views(images, topic=topic, step=step)
+    overlay = Path(out_dir) / "overlays" / name if out_dir is not None else None
+    det = detect_views(views, board, workers=workers, overlay_dir=overlay, progress=progress, desc=f"detect {name}")
+    cal = calibrate_mono(det, options, name=name)
+    files = {}
+    if out_dir is not None:
+        out = Path(out_dir)
+        files["camera_yaml"] = write_camera_yaml(out / f"{name}.yaml", cal.camera)
+        files.update(write_calibration_report(out, [cal], [det], board=board, options=options, warnings=det.warnings))
+    return CameraCalibrationResult(calibration=cal, detections=det, files=files)
+
+
+def calibrate_stereo(left, right=None, board=None, options=None, out_dir=None, left_topic=None, right_topic=None,
+                     names=("left", "right"), max_dt=0.005, workers=2, progress=True, step=1):
+    """Calibrate a stereo camera (mono each, then stereo and rectification) and write the results.
+
+    left, right: two folders (pairs matched by name, see :mod:`pipelines.camera.sources`), or
+    ``left`` a ROS 1 ``.bag`` with ``left_topic``/``right_topic`` (pairs matched by header stamp
+    within ``max_dt`` s) and ``right`` None, or two equal-length sequences of arrays/paths.
+    board: :class:`Board` or board YAML path. out_dir: where to write ``{left}.yaml`` and
+    ``{right}.yaml`` (ROS camera_calibration with R1/P1 and R2/P2), ``stereo.yaml``,
+    ``T_{left}_{right}.yaml`` (transform YAML of the right camera in the left frame, with its
+    covariance), ``report.md``, ``report.json``, ``per_view_errors.png`` and overlays; None
+    writes nothing. Unmatched images are warned about and listed in the report.
+    Returns :class:`StereoCalibrationResult`.
+    """
+    from pathlib import Path
+    from ..io import TransformRecord, write_camera_yaml, write_transform_yaml
+    from .detect import CameraWarning, detect_views
+    from .report import write_calibration_report, write_stereo_yaml
+    from .sources import resolve_stereo_views
+    if board is None:
+        raise CameraError("calibrate_stereo: a board (Board or board YAML) is required")
+    board = _board(board)
+    options = options or CalibrationOptions()
+    pairs = resolve_stereo_views(left, right, left_topic=left_topic, right_topic=right_topic, max_dt=max_dt, step=step)
+    for side, unmatched in (("left", pairs.unmatched_left), ("right", pairs.unmatched_right)):
+        if unmatched:
+            warnings.warn(f"{len(unmatched)} {side} image(s) without a partner: {', '.join(unmatched[:10])}",
+                          CameraWarning, stacklevel=2)
+    dets, monos = [], []
+    for name, views in zip(names, (pairs.left, pairs.right)):
+        overlay = Path(out_dir) / "overlays" / name if out_dir is not None else None
+        det = detect_views(views, board, workers=workers, overlay_dir=overlay, progress=progress, desc=f"detect {name}")
+        dets.append(det)
+        monos.append(calibrate_mono(det, options, name=name))
+    st = calibrate_stereo_pair(dets[0], dets[1], monos[0], monos[1], options)
+    files = {}
+    if out_dir is not None:
+        out = Path(out_dir)
+        files["left_yaml"] = write_camera_yaml(out / f"{names[0]}.yaml", st.left)
+        files["right_yaml"] = write_camera_yaml(out / f"{names[1]}.yaml", st.right)
+        files["stereo_yaml"] = write_stereo_yaml(out / "stereo.yaml", st)
+        record = TransformRecord(
+            matrix=st.T_left_right, parent=names[0], child=names[1],
+            method="cv2.stereoCalibrate " + ("(intrinsics refined)" if options.refine_intrinsics else "(CALIB_FIX_INTRINSIC)"),
+            n_samples=int(st.used.sum()), covariance=st.covariance,
+            residuals={"stereo_rms_px": st.rms, "epipolar_mean_px": float(st.epipolar_px.mean()),
+                       "epipolar_std_px": float(st.epipolar_px.std()), "rectified_dy_mean_px": float(st.rectified_dy_px.mean()),
+                       "rectified_dy_std_px": float(st.rectified_dy_px.std()), "sigma_px": st.sigma_px},
+            extra={"baseline_m": st.baseline, "n_points": st.n_points,
+                   "covariance_note": "conditional on the intrinsics; board poses marginalised"})
+        files["extrinsics_yaml"] = write_transform_yaml(out / f"T_{names[0]}_{names[1]}.yaml", record)
+        files.update(write_calibration_report(
+            out, monos, dets, stereo=st, unmatched={"left": pairs.unmatched_left, "right": pairs.unmatched_right},
+            board=board, options=options, warnings=dets[0].warnings + dets[1].warnings))
+    return StereoCalibrationResult(left=monos[0], right=monos[1], stereo=st, detections_left=dets[0],
+                                   detections_right=dets[1], unmatched_left=pairs.unmatched_left,
+                                   unmatched_right=pairs.unmatched_right, files=files)

@@ -1,0 +1,1 @@
+"""Video: frame sources (image folders, video files, bag topics) and deinterlacing."""
