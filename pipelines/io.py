@@ -288,12 +288,10 @@ def write_transform_yaml(path, record):
     return atomic_write(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120))
 
 
-def read_transform_yaml(path):
-    """Read a transform YAML into a :class:`TransformRecord` (translations in metres).
-
-    ``matrix`` is required; if ``translation``/``quaternion_xyzw`` are present they must agree
-    with it. ``units: mm`` files are converted to metres.
-    """
+def read_yaml_mapping(path, what):
+    """Load a YAML file that must hold one mapping; ``what`` says what the mapping should
+    contain, for the error. Unreadable files, invalid YAML (with its line) and non-mappings
+    raise FileFormatError naming the file."""
     try:
         doc = yaml.safe_load(Path(path).read_text())
     except OSError as e:
@@ -302,7 +300,17 @@ def read_transform_yaml(path):
         mark = getattr(e, "problem_mark", None)
         raise FileFormatError(path, mark.line + 1 if mark else None, f"not valid YAML ({getattr(e, 'problem', e)})") from None
     if not isinstance(doc, dict):
-        raise FileFormatError(path, None, "expected a mapping with keys parent, child, matrix, ...")
+        raise FileFormatError(path, None, f"expected a mapping with {what}")
+    return doc
+
+
+def read_transform_yaml(path):
+    """Read a transform YAML into a :class:`TransformRecord` (translations in metres).
+
+    ``matrix`` is required; if ``translation``/``quaternion_xyzw`` are present they must agree
+    with it. ``units: mm`` files are converted to metres.
+    """
+    doc = read_yaml_mapping(path, "keys parent, child, matrix, ...")
     units = doc.get("units", "m")
     if units not in UNIT_SCALE:
         raise FileFormatError(path, None, f"units: expected one of {sorted(UNIT_SCALE)}, got {units!r}")
@@ -468,15 +476,7 @@ def read_camera_yaml(path):
     :func:`write_camera_yaml` for the keys). Every key is required; matrix shapes, the
     coefficient count of the distortion model, the form of K and the rotation R are checked,
     and a problem raises FileFormatError naming the key."""
-    try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        raise FileFormatError(path, mark.line + 1 if mark else None, f"not valid YAML ({getattr(e, 'problem', e)})") from None
-    if not isinstance(doc, dict):
-        raise FileFormatError(path, None, f"expected a mapping with keys {', '.join(CAMERA_YAML_KEYS)}")
+    doc = read_yaml_mapping(path, f"keys {', '.join(CAMERA_YAML_KEYS)}")
     missing = [k for k in CAMERA_YAML_KEYS if k not in doc]
     if missing:
         raise FileFormatError(path, None, f"missing key(s) {', '.join(missing)} of a ROS camera_calibration YAML")

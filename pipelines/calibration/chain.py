@@ -52,11 +52,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from .. import geometry
 from ..errors import CalibrationError, FileFormatError, GeometryError
-from ..io import UNIT_SCALE, TransformRecord, atomic_write, read_transform_yaml, write_transform_yaml
+from ..io import (UNIT_SCALE, TransformRecord, atomic_write, read_transform_yaml, read_yaml_mapping,
+                  write_transform_yaml)
 from ..report import figure_png
 
 #: tolerance for a covariance's symmetry and smallest eigenvalue, relative to its largest entry
@@ -509,15 +509,7 @@ def load_chain(path):
     FileFormatError naming the chain file and the key (``links[2].sigma_rotation_deg: ...``).
     """
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        raise FileFormatError(path, mark.line + 1 if mark else None, f"not valid YAML ({getattr(e, 'problem', e)})") from None
-    if not isinstance(doc, dict):
-        raise FileFormatError(path, None, "expected a mapping with keys units, links[, target_point_m]")
+    doc = read_yaml_mapping(path, "keys units, links[, target_point_m]")
     unknown = sorted(set(doc) - TOP_KEYS)
     if unknown:
         raise FileFormatError(path, None, f"unknown key(s) {', '.join(unknown)} "

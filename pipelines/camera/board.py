@@ -35,7 +35,7 @@ import numpy as np
 import yaml
 
 from ..errors import CameraError, FileFormatError
-from ..io import atomic_write
+from ..io import atomic_write, read_yaml_mapping
 
 BOARD_TYPES = ("chessboard", "charuco")
 DETECTORS = ("classic", "sb")
@@ -167,15 +167,9 @@ def read_board_yaml(path):
     """Read a board YAML (keys in the module docstring) into a :class:`Board`, lengths in
     metres. Raises FileFormatError for a missing, unknown or ill-typed key and for an
     impossible board (e.g. markers larger than squares)."""
-    try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    except yaml.YAMLError as e:
-        raise FileFormatError(path, None, f"not valid YAML ({getattr(e, 'problem', e)})") from None
-    if not isinstance(doc, dict) or doc.get("type") not in BOARD_TYPES:
-        raise FileFormatError(path, None, f"expected a mapping with type: one of {BOARD_TYPES}, "
-                              f"got {doc.get('type') if isinstance(doc, dict) else doc!r}")
+    doc = read_yaml_mapping(path, f"type: one of {BOARD_TYPES}")
+    if doc.get("type") not in BOARD_TYPES:
+        raise FileFormatError(path, None, f"type: expected one of {BOARD_TYPES}, got {doc.get('type')!r}")
     kind = doc["type"]
     unknown = set(doc) - _KEYS[kind]
     if unknown:

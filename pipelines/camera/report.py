@@ -27,7 +27,7 @@ import numpy as np
 import yaml
 
 from ..errors import FileFormatError
-from ..io import atomic_write
+from ..io import atomic_write, read_yaml_mapping
 
 STEREO_YAML_MATRICES = {"R": (3, 3), "T": (3,), "T_right_left": (4, 4), "E": (3, 3), "F": (3, 3), "R1": (3, 3),
                         "R2": (3, 3), "P1": (3, 4), "P2": (3, 4), "Q": (4, 4)}
@@ -55,14 +55,7 @@ def write_stereo_yaml(path, stereo):
 def read_stereo_yaml(path):
     """Read a stereo YAML: a dict with the matrices as numpy arrays (shapes checked) and the
     scalars as they are. Raises FileFormatError naming a missing or ill-shaped key."""
-    try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    except yaml.YAMLError as e:
-        raise FileFormatError(path, None, f"not valid YAML ({getattr(e, 'problem', e)})") from None
-    if not isinstance(doc, dict):
-        raise FileFormatError(path, None, "expected a mapping (stereo YAML)")
+    doc = read_yaml_mapping(path, "the keys of a stereo YAML")
     missing = [k for k in (*STEREO_YAML_MATRICES, "image_width", "image_height", "baseline_m") if k not in doc]
     if missing:
         raise FileFormatError(path, None, f"missing key(s) {', '.join(missing)} of a stereo YAML")
