@@ -61,6 +61,15 @@ def _calibrate_pivot(args):
     print(f"wrote {path}")
 
 
+def _calibrate_hand_eye(args):
+    from .calibration.hand_eye import calibrate_hand_eye_files
+    run = calibrate_hand_eye_files(args.hand, args.eye, args.output, method=args.method, model=args.model,
+                                   tolerance_s=args.tolerance_s, z_out_path=args.z_output, invert_eye=args.invert_eye,
+                                   frames=(args.parent, args.child), z_frames=(args.z_parent, args.z_child),
+                                   seed=args.seed)
+    print(run.summary())
+
+
 def _camera_options(args):
     from .camera.calibrate import CalibrationOptions
     return CalibrationOptions(fix_principal_point=args.fix_principal_point, fix_aspect=args.fix_aspect,
@@ -136,6 +145,15 @@ def _analyze_tracker_accuracy(args):
     print(f"report: {Path(args.out) / 'tracker_accuracy.md'}")
 
 
+def _analyze_reprojection(args):
+    from .analysis.reprojection import evaluate_reprojection
+    from .analysis.reprojection_report import reprojection_markdown
+    results = evaluate_reprojection(args.camera, args.board, args.x, args.target, args.poses, args.frames, args.out,
+                                    n_overlays=args.overlays)
+    print(reprojection_markdown(results))
+    print(f"report: {Path(args.out) / 'reprojection.md'}")
+
+
 def _demo(args):
     from .demo import run_demo
     print(run_demo(args.out))
@@ -191,6 +209,25 @@ def build_parser():
     piv.add_argument("-o", "--output", required=True, help="transform YAML T_tool_tip to write")
     piv.set_defaults(func=_calibrate_pivot)
 
+    from .calibration.hand_eye import HAND_EYE_METHODS, ROBOT_WORLD_METHODS
+    he = csub.add_parser("hand-eye", help="hand-eye AX=XB (X = T_hand_cam) or robot-world AX=ZB")
+    he.add_argument("hand", help="TUM of T_base_hand (e.g. the camera marker in the tracker)")
+    he.add_argument("eye", help="TUM of T_cam_target (the board in the camera, e.g. by PnP)")
+    he.add_argument("--model", choices=["axxb", "axzb"], default="axxb", help="axxb (default) or axzb (also Z)")
+    he.add_argument("--method", choices=list(HAND_EYE_METHODS + ROBOT_WORLD_METHODS), default=None,
+                    help="axxb: robust (default), chou-kamel, daniilidis, opencv-*; axzb: refined (default), shah, "
+                         "opencv-shah, opencv-li")
+    he.add_argument("--tolerance-s", type=float, default=0.005, help="largest stamp difference of a pair (default 5 ms)")
+    he.add_argument("--invert-eye", action="store_true", help="EYE holds T_target_cam (invert it)")
+    he.add_argument("--seed", type=int, default=0, help="seed of the robust method's sampling")
+    he.add_argument("--parent", default="hand", help="frame names written for X (default hand → cam)")
+    he.add_argument("--child", default="cam")
+    he.add_argument("--z-parent", default="base", help="frame names written for Z (default base → target)")
+    he.add_argument("--z-child", default="target")
+    he.add_argument("--z-output", help="Z YAML (axzb; default: OUTPUT with _Z)")
+    he.add_argument("-o", "--output", required=True, help="transform YAML of X to write")
+    he.set_defaults(func=_calibrate_hand_eye)
+
     def camera_options(p):
         p.add_argument("--board", required=True, help="board YAML (chessboard or ChArUco)")
         p.add_argument("--fix-principal-point", action="store_true", help="keep cx, cy at the image centre")
@@ -238,6 +275,17 @@ def build_parser():
     ta.add_argument("--min-segment-s", type=float, default=0.5, help="shortest still segment (default 0.5 s)")
     ta.add_argument("--out", required=True, help="folder for tracker_accuracy.md/.json/.png")
     ta.set_defaults(func=_analyze_tracker_accuracy)
+
+    rp = asub.add_parser("reprojection", help="hand-eye result judged by reprojecting the board corners")
+    rp.add_argument("x", nargs="+", metavar="X.yaml", help="hand-eye result(s) T_marker_cam; several are compared")
+    rp.add_argument("--camera", required=True, help="camera YAML (ROS camera_calibration)")
+    rp.add_argument("--board", required=True, help="board YAML")
+    rp.add_argument("--target", required=True, help="transform YAML of the board in the tracker frame")
+    rp.add_argument("--poses", required=True, help="TUM of the camera marker's poses at the frame times (sync pair)")
+    rp.add_argument("--frames", required=True, help="CSV with file,frame_time (as video deinterlace writes)")
+    rp.add_argument("--overlays", type=int, default=6, help="overlay images to write (default 6)")
+    rp.add_argument("--out", required=True, help="report folder")
+    rp.set_defaults(func=_analyze_reprojection)
 
     syn = sub.add_parser("sync", help="tracker–video time alignment and frame pairing")
     ssub = syn.add_subparsers(dest="sync_command", required=True, metavar="SUBCOMMAND")

@@ -7,7 +7,8 @@ from hypothesis import given, strategies as st
 from pipelines.camera import synthetic as sy
 from pipelines.camera.board import Board
 from pipelines.camera.calibrate import calibrate_camera, calibrate_stereo
-from pipelines.camera.sources import list_images, pair_by_stamp, pair_stereo_folders, resolve_views
+from pipelines.camera.sources import list_images, pair_stereo_folders, resolve_views
+from pipelines.sync.streams import match_stamps
 from pipelines.errors import CameraError
 
 cv2 = pytest.importorskip("cv2")
@@ -54,8 +55,8 @@ def test_folder_pairing_rule(tmp_path):
 
 @given(tl=st.lists(st.floats(0, 10), min_size=0, max_size=12),
        tr=st.lists(st.floats(0, 10), min_size=0, max_size=12), max_dt=st.floats(0.0, 0.5))
-def test_pair_by_stamp_is_one_to_one_and_within_tolerance(tl, tr, max_dt):
-    pairs = pair_by_stamp(tl, tr, max_dt)
+def test_match_stamps_is_one_to_one_and_within_tolerance(tl, tr, max_dt):
+    pairs = match_stamps(tl, tr, max_dt)
     assert len(set(pairs[:, 0])) == len(pairs) == len(set(pairs[:, 1]))
     for i, j in pairs:
         assert abs(tl[i] - tr[j]) <= max_dt

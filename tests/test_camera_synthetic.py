@@ -37,7 +37,8 @@ def test_board_yaml_round_trip_in_mm(tmp_path):
     ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 2\nunits: mm\nmarker_size: 1\n", "unknown key\\(s\\) for a chessboard: marker_size"),
     ("type: charuco\nsquares: [5, 4]\nsquare_size: 2\nmarker_size: 2.5\nunits: mm\ndictionary: DICT_4X4_50\n", "marker_size must be in"),
     ("type: charuco\nsquares: [5, 4]\nsquare_size: 2\nunits: mm\n", "missing key\\(s\\) dictionary, marker_size"),
-    ("type: circles\n", "expected a mapping with type"),
+    ("type: circles\n", "type: expected one of"),
+    ("- just a list\n", "expected a mapping with type"),
     ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: -1\nunits: mm\n", "square_size must be positive"),
 ])
 def test_board_yaml_errors_say_what_is_wrong(tmp_path, text, message):

@@ -88,3 +88,23 @@ def test_calibrate_stereo_and_camera_on_real_pairs(shared_data, tmp_path):
     assert "rejected" in p.stdout and (tmp_path / "m" / "left.yaml").is_file()
     p = run("calibrate", "camera", tmp_path, "--board", tmp_path / "board.yaml", "--out", tmp_path / "x", ok=False)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "no image files" in p.stderr
+
+
+def test_calibrate_hand_eye_files(tmp_path):
+    from pipelines.calibration.hand_eye import synthetic_rig
+    from pipelines.io import write_tum
+    rig = synthetic_rig(20, np.deg2rad(0.1), 0.3e-3, outlier_fraction=0.1, seed=1, noise_seed=2)
+    t = 10.0 + np.arange(20) * 0.5
+    write_tum(tmp_path / "hand.tum", t, rig.T_base_hand)
+    write_tum(tmp_path / "eye.tum", t + 0.001, rig.T_cam_target)        # stamps 1 ms apart pair
+    p = run("calibrate", "hand-eye", tmp_path / "hand.tum", tmp_path / "eye.tum", "-o", tmp_path / "X.yaml")
+    assert "20" in p.stdout and "wrote" in p.stdout
+    X = read_transform_yaml(tmp_path / "X.yaml")
+    dt, dr = geometry.pose_error(X.matrix, rig.X)
+    assert dt < 1e-3 and np.rad2deg(dr) < 0.2 and X.covariance is not None
+    p = run("calibrate", "hand-eye", tmp_path / "hand.tum", tmp_path / "eye.tum", "--model", "axzb",
+            "-o", tmp_path / "X2.yaml", "--z-output", tmp_path / "Z.yaml")
+    assert (tmp_path / "Z.yaml").is_file()
+    p = run("calibrate", "hand-eye", tmp_path / "hand.tum", tmp_path / "eye.tum", "--tolerance-s", "0.0001",
+            "-o", tmp_path / "X3.yaml", ok=False)
+    assert p.returncode == 2 and "no pose pairs" in p.stderr and "Traceback" not in p.stderr

@@ -100,7 +100,7 @@ def test_folder_video_and_cli(interlaced, tmp_path, capsys):
     assert run.report.overall and len(run.written) == 2 * len(interlaced.frames)
     assert any("f999.png" in w for w in warnings)
     rows = list(csv.DictReader(open(tmp_path / "out" / "frames.csv")))
-    assert [r["field"] for r in rows[:2]] == ["top", "bottom"] and np.isclose(float(rows[1]["time"]), 1 / 60)
+    assert [r["field"] for r in rows[:2]] == ["top", "bottom"] and np.isclose(float(rows[1]["frame_time"]), 1 / 60)
     first = cv2.imread(str(tmp_path / "out" / rows[0]["file"]), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(first, deinterlace(interlaced.frames[0], "top"))
     # a video file OpenCV can read (lossless FFV1 is not always there: MJPG is)

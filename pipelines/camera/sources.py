@@ -160,25 +160,6 @@ def views_from_bag(bag, topic=None, step=1):
     return views
 
 
-def pair_by_stamp(t_left, t_right, max_dt):
-    """Pair two sorted-or-not stamp arrays one to one: each left stamp with the nearest right stamp
-    within ``max_dt`` seconds, closest pairs first. Returns (M, 2) index pairs sorted by left
-    index."""
-    tl, tr = np.asarray(t_left, dtype=np.float64), np.asarray(t_right, dtype=np.float64)
-    if tl.size == 0 or tr.size == 0:
-        return np.zeros((0, 2), dtype=int)
-    dt = np.abs(tl[:, None] - tr[None, :])
-    cand = np.argwhere(dt <= max_dt)
-    order = np.argsort(dt[cand[:, 0], cand[:, 1]], kind="stable")
-    used_l, used_r, pairs = set(), set(), []
-    for i, j in cand[order]:
-        if i not in used_l and j not in used_r:
-            used_l.add(i)
-            used_r.add(j)
-            pairs.append((i, j))
-    return np.array(sorted(pairs), dtype=int).reshape(-1, 2)
-
-
 def stereo_views_from_bag(bag, left_topic, right_topic, max_dt=0.005, step=1):
     """Stereo views from two image topics of a bag, paired by header stamp (nearest, within
     ``max_dt`` seconds, one to one). Unpaired messages are reported by name."""
@@ -186,7 +167,8 @@ def stereo_views_from_bag(bag, left_topic, right_topic, max_dt=0.005, step=1):
         raise CameraError("a stereo bag needs both --left-topic and --right-topic")
     left = views_from_bag(bag, left_topic, step=step)
     right = views_from_bag(bag, right_topic, step=step)
-    pairs = pair_by_stamp([v.stamp for v in left], [v.stamp for v in right], max_dt)
+    from ..sync.streams import match_stamps
+    pairs = match_stamps([v.stamp for v in left], [v.stamp for v in right], max_dt)
     if len(pairs) == 0:
         raise CameraError(f"{bag}: no {left_topic} / {right_topic} messages within {max_dt * 1e3:g} ms of each other")
     il, ir = set(pairs[:, 0]), set(pairs[:, 1])

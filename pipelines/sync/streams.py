@@ -27,6 +27,34 @@ HIDDEN_STAMP = 0.0
 #: stream's median spacing (2.5: one lost sample is bridged, two are not)
 GAP_FACTOR = 2.5
 
+def match_stamps(times_a, times_b, max_dt):
+    """Pair two timestamp arrays one to one: candidate pairs are those within ``max_dt``
+    seconds, taken closest first, each stamp used at most once; so no two unpaired stamps are
+    within ``max_dt`` of each other. Input order does not matter.
+
+    Returns (M, 2) integer index pairs (into times_a, times_b), sorted by the first index.
+    Memory and time grow with the number of candidate pairs, not with len(a) × len(b).
+    """
+    ta = np.asarray(times_a, dtype=np.float64).ravel()
+    tb = np.asarray(times_b, dtype=np.float64).ravel()
+    if ta.size == 0 or tb.size == 0:
+        return np.zeros((0, 2), dtype=int)
+    order = np.argsort(tb, kind="stable")
+    sb = tb[order]
+    lo = np.searchsorted(sb, ta - max_dt, side="left")
+    hi = np.searchsorted(sb, ta + max_dt, side="right")
+    ia = np.repeat(np.arange(ta.size), hi - lo)
+    jb = order[np.concatenate([np.arange(a, b) for a, b in zip(lo, hi)]).astype(int)] if ia.size else ia
+    gap = np.abs(ta[ia] - tb[jb])
+    used_a, used_b, pairs = np.zeros(ta.size, bool), np.zeros(tb.size, bool), []
+    for k in np.argsort(gap, kind="stable"):
+        i, j = ia[k], jb[k]
+        if gap[k] <= max_dt and not used_a[i] and not used_b[j]:
+            used_a[i] = used_b[j] = True
+            pairs.append((i, j))
+    return np.array(sorted(pairs), dtype=int).reshape(-1, 2)
+
+
 STATUS_OK = "ok"
 STATUS_HIDDEN = "hidden"
 STATUS_GAP = "gap"

@@ -136,7 +136,7 @@ def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=Fals
     :func:`pipelines.video.sources.iter_frames`) and write deinterlaced frames.
 
     Writes ``out_dir/interlace.csv`` (index, name, time, comb_ratio, interlaced) and, unless
-    ``detect_only``, PNG frames in ``out_dir/frames/`` with ``out_dir/frames.csv`` (file, time,
+    ``detect_only``, PNG frames in ``out_dir/frames/`` with ``out_dir/frames.csv`` (file, frame_time,
     source index, field): one frame per input frame keeping the ``keep`` field, or, with
     ``split``, two per input frame at the field times (:func:`split_fields`; the field period
     is half the source's frame period). Returns a :class:`DeinterlaceRun`.
@@ -183,7 +183,7 @@ def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=Fals
     if written:
         buf = _io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["file", "time", "source_index", "field"])
+        w.writerow(["file", "frame_time", "source_index", "field"])
         w.writerows([(p.relative_to(out).as_posix(), repr(t), i, f) for p, t, i, f in written])
         atomic_write(out / "frames.csv", buf.getvalue())
     return DeinterlaceRun(report, written, out)
