@@ -115,3 +115,19 @@ def test_folder_video_and_cli(interlaced, tmp_path, capsys):
     rows = list(csv.DictReader(open(tmp_path / "v" / "interlace.csv")))
     assert len(rows) == len(interlaced.frames) and all(r["interlaced"] == "1" for r in rows)
     assert main(["video", "deinterlace", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_bag_topic_source(interlaced, tmp_path):
+    from test_bag import IMG, raw_image, write_bag
+    t0 = 1700000000.0
+    msgs = [("/microscope/left/image_raw", IMG, raw_image(t0 + i / 30, f, "mono8"))
+            for i, f in enumerate(interlaced.frames)]
+    write_bag(tmp_path / "rec.bag", msgs)
+    run = deinterlace_video(tmp_path / "rec.bag", tmp_path / "out", topic="/microscope/left/image_raw",
+                            progress=False)
+    assert run.report.overall and run.report.interlaced.all()
+    assert [w[1] for w in run.written] == pytest.approx(t0 + np.arange(len(interlaced.frames)) / 30, abs=1e-6)
+    first = cv2.imread(str(run.written[0][0]), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(first, deinterlace(interlaced.frames[0], "top"))
+    with pytest.raises(VideoError, match="needs --topic"):
+        list(deinterlace_video(tmp_path / "rec.bag", tmp_path / "o2", progress=False).written)
