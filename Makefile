@@ -44,6 +44,7 @@ demo: setup
 
 bench: setup
 	$(PY) bench/registration.py
+	$(PY) bench/calibration.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .hypothesis

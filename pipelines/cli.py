@@ -159,6 +159,11 @@ def _demo(args):
     print(run_demo(args.out))
 
 
+def _group(sub, name, help):
+    """A subcommand that holds subcommands of its own."""
+    return sub.add_parser(name, help=help).add_subparsers(dest=f"{name}_command", required=True, metavar="SUBCOMMAND")
+
+
 def build_parser():
     from .registration import METHODS, METRICS
     p = argparse.ArgumentParser(prog="ambfpp", description="AMBF++: calibration, registration and training data "
@@ -166,8 +171,7 @@ def build_parser():
     p.add_argument("--version", action="version", version=f"ambfpp {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    reg = sub.add_parser("register", help="point-set registration and its evaluation")
-    rsub = reg.add_subparsers(dest="register_command", required=True, metavar="SUBCOMMAND")
+    rsub = _group(sub, "register", "point-set registration and its evaluation")
     pts = rsub.add_parser("points", help="fit one transform dst ≈ T(src) to a paired-point CSV")
     pts.add_argument("pairs", help="CSV with src_x,src_y,src_z,dst_x,dst_y,dst_z[,group]")
     pts.add_argument("--method", choices=list(METHODS), default="rigid")
@@ -198,8 +202,7 @@ def build_parser():
     ph.add_argument("-o", "--output", required=True, help="transform YAML T_tracker_phantom to write")
     ph.set_defaults(func=_register_phantom)
 
-    cal = sub.add_parser("calibrate", help="pivot, hand-eye and camera calibration")
-    csub = cal.add_subparsers(dest="calibrate_command", required=True, metavar="SUBCOMMAND")
+    csub = _group(sub, "calibrate", "pivot, hand-eye and camera calibration")
     piv = csub.add_parser("pivot", help="tool tip from poses pivoting about a fixed point")
     piv.add_argument("poses", help="TUM file of T_tracker_tool (lines that are not valid poses are skipped)")
     piv.add_argument("--method", choices=["algebraic", "sphere", "ransac"], default="algebraic")
@@ -256,8 +259,7 @@ def build_parser():
     camera_options(st)
     st.set_defaults(func=_calibrate_stereo)
 
-    ana = sub.add_parser("analyze", help="error analysis of calibrated chains")
-    asub = ana.add_subparsers(dest="analyze_command", required=True, metavar="SUBCOMMAND")
+    asub = _group(sub, "analyze", "error analysis of calibrated chains")
     ch = asub.add_parser("chain", help="first-order and Monte-Carlo uncertainty of a transform chain")
     ch.add_argument("chain", help="chain YAML (links: transform YAML files or inline matrices, with σ)")
     ch.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -287,8 +289,7 @@ def build_parser():
     rp.add_argument("--out", required=True, help="report folder")
     rp.set_defaults(func=_analyze_reprojection)
 
-    syn = sub.add_parser("sync", help="tracker–video time alignment and frame pairing")
-    ssub = syn.add_subparsers(dest="sync_command", required=True, metavar="SUBCOMMAND")
+    ssub = _group(sub, "sync", "tracker–video time alignment and frame pairing")
     se = ssub.add_parser("estimate", help="time offset by cross-correlating angular speeds")
     se.add_argument("tracker", help="TUM file of the tracker's poses")
     se.add_argument("video", help="TUM file of the video-derived poses (target pose per frame, by PnP)")
@@ -304,8 +305,7 @@ def build_parser():
     sp.add_argument("--index", required=True, help="frame index CSV (frame_index, frame_time, tracker_time, status)")
     sp.set_defaults(func=_sync_pair)
 
-    vid = sub.add_parser("video", help="video tools")
-    vsub = vid.add_subparsers(dest="video_command", required=True, metavar="SUBCOMMAND")
+    vsub = _group(sub, "video", "video tools")
     de = vsub.add_parser("deinterlace", help="detect interlacing and deinterlace by line interpolation")
     de.add_argument("source", help="image folder, video file, or .bag (with --topic)")
     de.add_argument("--topic", help="image topic when SOURCE is a bag")
