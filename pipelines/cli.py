@@ -3,6 +3,7 @@ library function and prints what it found; errors caused by input print one line
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -152,6 +153,13 @@ def _analyze_reprojection(args):
                                     n_overlays=args.overlays)
     print(reprojection_markdown(results))
     print(f"report: {Path(args.out) / 'reprojection.md'}")
+
+
+def _video_board_poses(args):
+    from .camera.pnp import board_poses_files
+    poses = board_poses_files(args.source, args.camera, args.board, args.output, fps=args.fps)
+    print(poses.summary())
+    print(f"wrote {args.output}")
 
 
 def _demo(args):
@@ -318,14 +326,27 @@ def build_parser():
     de.add_argument("--out", required=True, help="output folder")
     de.set_defaults(func=_video_deinterlace)
 
+    bp = vsub.add_parser("board-poses", help="the board's pose in the camera per frame (PnP), as TUM")
+    bp.add_argument("source", help="frames CSV (file,frame_time) or a folder of images")
+    bp.add_argument("--camera", required=True, help="camera YAML")
+    bp.add_argument("--board", required=True, help="board YAML")
+    bp.add_argument("--fps", type=float, default=30.0, help="frame rate for a folder (time = index / fps)")
+    bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
+    bp.set_defaults(func=_video_board_poses)
+
     demo = sub.add_parser("demo", help="run the sample evaluation and write a report")
     demo.add_argument("--out", default="out/demo", help="report folder (default: out/demo)")
     demo.set_defaults(func=_demo)
     return p
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"warning: {message}", file=sys.stderr)
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    warnings.showwarning = _show_warning
     try:
         args.func(args)
     except AmbfppError as e:

@@ -120,3 +120,28 @@ def test_files_and_cli_compare_two_x(tmp_path, capsys):
     assert main(["analyze", "reprojection", str(tmp_path / "X_true.yaml"), *map(str, args),
                  "--out", str(tmp_path / "bad")]) == 2
     assert "missing column file" in capsys.readouterr().err
+
+
+def test_board_poses_by_pnp(tmp_path, capsys):
+    from pipelines.camera.pnp import board_pose
+    from pipelines.io import read_tum
+    T_tm, T_cb = rig(5, seed=11)
+    rng = np.random.default_rng(12)
+    (tmp_path / "f").mkdir()
+    for i, T in enumerate(T_cb):
+        cv2.imwrite(str(tmp_path / "f" / f"{i:02d}.png"),
+                    render_board_view(BOARD, K, DIST, T, (640, 480), blur_px=0.7, noise_sigma=1.0, rng=rng))
+    cv2.imwrite(str(tmp_path / "f" / "05.png"), np.full((480, 640), 128, np.uint8))      # no board
+    write_camera_yaml(tmp_path / "camera.yaml", CAMERA)
+    write_board_yaml(tmp_path / "board.yaml", BOARD)
+    assert main(["video", "board-poses", str(tmp_path / "f"), "--camera", str(tmp_path / "camera.yaml"), "--board",
+                 str(tmp_path / "board.yaml"), "--fps", "10", "-o", str(tmp_path / "video.tum")]) == 0
+    out, err = capsys.readouterr()
+    assert "warning: 05.png: board not found" in err
+    assert "5 of 6 frames" in out and "skipped 05.png" in out
+    traj = read_tum(tmp_path / "video.tum")
+    assert np.allclose(traj.times, np.arange(5) / 10)
+    dt, dr = g.pose_error(traj.T, T_cb)
+    assert dt.max() < 2e-4 and np.rad2deg(dr).max() < 0.1
+    with pytest.raises(Exception, match="at least 6 corners"):
+        board_pose(np.zeros((4, 2)), np.zeros((4, 3)), CAMERA)

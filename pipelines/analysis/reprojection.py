@@ -14,14 +14,13 @@ e · Z / f millimetres in the board's plane (f = the mean of fx and fy): the siz
 on the object.
 """
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .. import geometry
-from ..errors import AnalysisError, FileFormatError
+from ..errors import AnalysisError
 
 
 @dataclass
@@ -112,34 +111,6 @@ def reprojection_errors(camera, T_marker_cam, T_tracker_board, T_tracker_marker,
                               np.concatenate(all_mm), predicted, detected)
 
 
-def read_frame_list(path):
-    """Frames CSV with columns ``file`` (image path, relative to the CSV's folder) and
-    ``frame_time`` (s), as ``ambfpp video deinterlace`` writes it. Returns (paths, times)."""
-    path = Path(path)
-    try:
-        text = path.read_text().splitlines()
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    rows = [(i, line) for i, line in enumerate(text, 1) if line.strip() and not line.lstrip().startswith("#")]
-    if not rows:
-        raise FileFormatError(path, None, "empty: expected a header with file,frame_time")
-    header = [h.strip() for h in next(csv.reader([rows[0][1]]))]
-    for col in ("file", "frame_time"):
-        if col not in header:
-            raise FileFormatError(path, rows[0][0], f"header is missing column {col} (got {','.join(header)})")
-    files, times = [], []
-    for lineno, line in rows[1:]:
-        r = next(csv.reader([line]))
-        if len(r) != len(header):
-            raise FileFormatError(path, lineno, f"expected {len(header)} fields, got {len(r)}")
-        try:
-            times.append(float(r[header.index("frame_time")]))
-        except ValueError:
-            raise FileFormatError(path, lineno, f"frame_time: expected a number, got {r[header.index('frame_time')]!r}") from None
-        files.append(path.parent / r[header.index("file")].strip())
-    return files, np.array(times)
-
-
 def poses_at_frames(frame_times, pose_times, T, tol_s=1e-6):
     """(F, 4, 4) poses for the frame times from a paired TUM (poses written at the frame times
     of the paired frames, in time order): NaN where a frame has no pose within ``tol_s``."""
@@ -169,7 +140,8 @@ def evaluate_reprojection(camera_yaml, board_yaml, x_yamls, target_yaml, poses_t
     camera = read_camera_yaml(camera_yaml)
     board = read_board_yaml(board_yaml)
     T_tb = read_transform_yaml(target_yaml).matrix
-    files, times = read_frame_list(frames_csv)
+    from ..video.sources import read_frames_csv
+    files, times = read_frames_csv(frames_csv)
     traj = read_tum(poses_tum)
     views = [View(name=p.name, path=p) for p in files]
     dets = detect_views(views, board, progress=progress, desc="detect").detections

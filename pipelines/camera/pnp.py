@@ -1,0 +1,101 @@
+"""The board's pose in the camera from one image (PnP): the video-derived pose stream that
+time alignment (``sync estimate``) and hand-eye calibration (the ``eye`` poses) take.
+
+For each view the detected corners and their board coordinates go to ``cv2.solvePnP`` with
+IPPE (Collins and Bartoli, "Infinitesimal plane-based pose estimation", IJCV 109, 2014: the
+closed form for planar targets), then ``cv2.solvePnPRefineLM`` minimises the reprojection
+error. Output poses are ``T_cam_board`` (metres, OpenCV camera axes).
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import geometry
+from ..errors import CameraError
+
+#: fewest corners a pose is computed from
+MIN_CORNERS = 6
+
+
+def board_pose(corners_px, object_points, camera):
+    """Pose ``T_cam_board`` (4, 4) of a planar board from n ≥ 6 corners (n, 2) px and their
+    board coordinates (n, 3) metres, through a :class:`pipelines.io.CameraModel`.
+    Returns (T_cam_board, RMS reprojection error in px)."""
+    import cv2
+    img = np.asarray(corners_px, dtype=np.float64).reshape(-1, 1, 2)
+    obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 1, 3)
+    if len(img) < MIN_CORNERS or len(obj) != len(img):
+        raise CameraError(f"PnP needs at least {MIN_CORNERS} corners with board coordinates, got {len(img)}")
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise CameraError("PnP found no pose")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    rms = float(np.sqrt(np.mean(np.sum((proj - img).reshape(-1, 2) ** 2, axis=1))))
+    return geometry.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()), rms
+
+
+@dataclass
+class BoardPoses:
+    """Board poses of a frame sequence: times (M,), T_cam_board (M, 4, 4), rms_px (M,), the
+    frame names used, and the frames left out with why."""
+
+    times: np.ndarray
+    T_cam_board: np.ndarray
+    rms_px: np.ndarray
+    names: list
+    skipped: list = field(default_factory=list)
+
+    def summary(self):
+        n = len(self.times)
+        line = (f"{n} of {n + len(self.skipped)} frames gave a board pose; reprojection RMS median "
+                f"{np.median(self.rms_px):.3f} px, max {np.max(self.rms_px):.3f} px" if n else "no board pose")
+        return "\n".join([line] + [f"  skipped {name}: {why}" for name, why in self.skipped[:20]])
+
+
+def board_poses(views, times, board, camera, progress=True):
+    """Detect the board in every view (:func:`pipelines.camera.detect.detect_views`) and compute
+    its pose (:func:`board_pose`). views: :class:`pipelines.camera.sources.View` list; times:
+    (F,) seconds. Returns :class:`BoardPoses`; raises CameraError when no frame gives a pose."""
+    from .detect import detect_views
+    dets = detect_views(views, board, progress=progress, desc="board poses").detections
+    keep_t, keep_T, rms, names, skipped = [], [], [], [], []
+    for t, det in zip(times, dets):
+        if not det.found:
+            skipped.append((det.name, det.warning or "board not found"))
+            continue
+        try:
+            T, e = board_pose(det.corners, det.object_points, camera)
+        except CameraError as err:
+            skipped.append((det.name, str(err)))
+            continue
+        keep_t.append(t)
+        keep_T.append(T)
+        rms.append(e)
+        names.append(det.name)
+    if not keep_t:
+        raise CameraError(f"no board pose in any of {len(dets)} frames")
+    return BoardPoses(np.array(keep_t), np.array(keep_T), np.array(rms), names, skipped)
+
+
+def board_poses_files(source, camera_yaml, board_yaml, out_tum, fps=30.0, progress=True):
+    """``ambfpp video board-poses``: frames from a frames CSV (``file,frame_time``) or an image
+    folder (time = index / fps), the camera and board YAMLs; writes the poses T_cam_board as a
+    TUM file at the frame times. Returns :class:`BoardPoses`."""
+    from pathlib import Path
+
+    from ..io import read_camera_yaml, write_tum
+    from ..video.sources import read_frames_csv
+    from .board import read_board_yaml
+    from .sources import View, list_images
+    source = Path(source)
+    if source.is_dir():
+        files = list_images(source)
+        times = np.arange(len(files)) / float(fps)
+    else:
+        files, times = read_frames_csv(source)
+    poses = board_poses([View(name=p.name, path=p) for p in files], times, read_board_yaml(board_yaml),
+                        read_camera_yaml(camera_yaml), progress=progress)
+    write_tum(out_tum, poses.times, poses.T_cam_board, comment=f"T_cam_board by PnP from {source}")
+    return poses
