@@ -172,6 +172,15 @@ def _group(sub, name, help):
     return sub.add_parser(name, help=help).add_subparsers(dest=f"{name}_command", required=True, metavar="SUBCOMMAND")
 
 
+def _add_extensions(sub):
+    """Subcommands that other packages of the distribution add (entry points of group
+    ``ambfpp.commands``: a function taking the subparsers object), e.g. ``ambf_plugin``'s
+    ``plugin`` and ``replay``. pipelines itself never imports them."""
+    from importlib.metadata import entry_points
+    for ep in sorted(entry_points(group="ambfpp.commands"), key=lambda e: e.name):
+        ep.load()(sub)
+
+
 def build_parser():
     from .registration import METHODS, METRICS
     p = argparse.ArgumentParser(prog="ambfpp", description="AMBF++: calibration, registration and training data "
@@ -333,6 +342,8 @@ def build_parser():
     bp.add_argument("--fps", type=float, default=30.0, help="frame rate for a folder (time = index / fps)")
     bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
     bp.set_defaults(func=_video_board_poses)
+
+    _add_extensions(sub)
 
     demo = sub.add_parser("demo", help="run the sample evaluation and write a report")
     demo.add_argument("--out", default="out/demo", help="report folder (default: out/demo)")

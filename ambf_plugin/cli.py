@@ -1,0 +1,48 @@
+"""``ambfpp plugin`` and ``ambfpp replay``: added to the ``ambfpp`` command through the
+``ambfpp.commands`` entry point (see pyproject.toml), so :mod:`pipelines` never imports this
+package. Nothing here imports rospy until a handler runs."""
+
+
+def _plugin(args):
+    if args.plugin_command == "camera-adf":
+        from .camera_adf import camera_adf_files
+        print(camera_adf_files(args.camera, args.output, name=args.name, near=args.near, far=args.far,
+                               parent=args.parent))
+        return
+    if not args.config:
+        raise SystemExit("ambfpp plugin: give --config scene.yaml (or a subcommand: camera-adf)")
+    from .node import run_node
+    run_node(args.config, node_name=args.node_name)
+
+
+def _replay(args):
+    from .replay import replay_files
+    replay_files(args.tum, topics=args.topic, rate=args.rate, loop=args.loop, frame_id=args.frame_id,
+                 hide=args.hide, start_delay=args.start_delay)
+
+
+def register(sub):
+    """Add ``plugin`` and ``replay`` to the ``ambfpp`` subparsers."""
+    p = sub.add_parser("plugin", help="the AMBF plugin node (rospy): tracker poses → AMBF objects and cameras")
+    p.add_argument("--config", help="scene YAML (see launch_config/README.md)")
+    p.add_argument("--node-name", default="ambfpp_plugin", help="ROS node name (default ambfpp_plugin)")
+    psub = p.add_subparsers(dest="plugin_command", required=False, metavar="SUBCOMMAND")
+    adf = psub.add_parser("camera-adf", help="AMBF camera block (ADF YAML) matching a calibrated camera")
+    adf.add_argument("camera", help="camera YAML (ROS camera_calibration)")
+    adf.add_argument("--name", default="microscope_left", help="AMBF camera name")
+    adf.add_argument("--parent", default=None, help="AMBF parent body of the camera (optional)")
+    adf.add_argument("--near", type=float, default=0.01, help="near clipping plane, m (default 0.01)")
+    adf.add_argument("--far", type=float, default=10.0, help="far clipping plane, m (default 10)")
+    adf.add_argument("-o", "--output", help="ADF YAML to write (default: print only)")
+    p.set_defaults(func=_plugin)
+
+    r = sub.add_parser("replay", help="publish TUM poses as geometry_msgs/PoseStamped at their recorded rate")
+    r.add_argument("tum", nargs="+", help="TUM file(s), one per tool")
+    r.add_argument("--topic", nargs="+", required=True, help="topic per TUM file (e.g. /atracsys/Drill/measured_cp)")
+    r.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    r.add_argument("--loop", action="store_true", help="start again at the end")
+    r.add_argument("--frame-id", default="tracker", help="header.frame_id (default tracker)")
+    r.add_argument("--hide", nargs=2, type=float, action="append", metavar=("START_S", "END_S"),
+                   help="publish stamp-0 (hidden) poses between these times from the start (repeatable)")
+    r.add_argument("--start-delay", type=float, default=0.5, help="seconds to wait for subscribers (default 0.5)")
+    r.set_defaults(func=_replay)

@@ -1,0 +1,3 @@
+Header header
+bool enable_position_controller
+geometry_msgs/Pose pose
