@@ -111,19 +111,6 @@ def reprojection_errors(camera, T_marker_cam, T_tracker_board, T_tracker_marker,
                               np.concatenate(all_mm), predicted, detected)
 
 
-def poses_at_frames(frame_times, pose_times, T, tol_s=1e-6):
-    """(F, 4, 4) poses for the frame times from a paired TUM (poses written at the frame times
-    of the paired frames, in time order): NaN where a frame has no pose within ``tol_s``."""
-    out = np.full((len(frame_times), 4, 4), np.nan)
-    nearest = np.searchsorted(pose_times, frame_times)
-    for k, (t, i) in enumerate(zip(frame_times, nearest)):
-        for c in (i - 1, i):
-            if 0 <= c < len(pose_times) and abs(pose_times[c] - t) <= tol_s:
-                out[k] = T[c]
-                break
-    return out
-
-
 def evaluate_reprojection(camera_yaml, board_yaml, x_yamls, target_yaml, poses_tum, frames_csv, out_dir,
                           n_overlays=6, progress=True):
     """``ambfpp analyze reprojection``: read the files, detect the board once on every frame,
@@ -145,6 +132,7 @@ def evaluate_reprojection(camera_yaml, board_yaml, x_yamls, target_yaml, poses_t
     traj = read_tum(poses_tum)
     views = [View(name=p.name, path=p) for p in files]
     dets = detect_views(views, board, progress=progress, desc="detect").detections
+    from ..sync.streams import poses_at_frames
     poses = poses_at_frames(times, traj.times, traj.T)
     results = [reprojection_errors(camera, read_transform_yaml(x).matrix, T_tb, poses, dets, label=Path(x).name)
                for x in x_yamls]

@@ -55,6 +55,19 @@ def match_stamps(times_a, times_b, max_dt):
     return np.array(sorted(pairs), dtype=int).reshape(-1, 2)
 
 
+def poses_at_frames(frame_times, pose_times, T, tol_s=1e-6):
+    """(F, 4, 4) poses for the frame times from a paired TUM (poses written at the frame times
+    of the paired frames, in time order): NaN where a frame has no pose within ``tol_s``."""
+    out = np.full((len(frame_times), 4, 4), np.nan)
+    nearest = np.searchsorted(pose_times, frame_times)
+    for k, (t, i) in enumerate(zip(frame_times, nearest)):
+        for c in (i - 1, i):
+            if 0 <= c < len(pose_times) and abs(pose_times[c] - t) <= tol_s:
+                out[k] = T[c]
+                break
+    return out
+
+
 STATUS_OK = "ok"
 STATUS_HIDDEN = "hidden"
 STATUS_GAP = "gap"
