@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 APT_PACKAGES := python3-venv python3-rospy python3-rosmaster python3-roslaunch \
   python3-rosbag python3-message-filters python3-genpy python3-genmsg python3-std-msgs \
   python3-geometry-msgs python3-sensor-msgs python3-rostopic ros-std-msgs \
-  ros-geometry-msgs ros-sensor-msgs libosmesa6 libusb-1.0-0
+  python3-tf2-msgs ros-geometry-msgs ros-sensor-msgs libosmesa6 libusb-1.0-0
 
 .PHONY: setup apt test demo bench clean
 

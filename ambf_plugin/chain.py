@@ -1,0 +1,184 @@
+"""The transform chain of the AMBF plugin and the checks on incoming tracker poses, in plain
+numpy (no ROS): everything here is testable without a master.
+
+The pose an AMBF object is commanded to, for an input pose ``T_in`` (e.g. the tracker's
+``T_tracker_marker``)::
+
+    T_world_obj = S(s) · T_world_tracker · T_pre · T_in · T_post
+
+* ``T_post`` (rigid) sits right of the input: the pivot tip ``T_marker_tip``, the hand-eye
+  ``X = T_marker_cam``, a mesh origin offset.
+* ``T_pre`` sits left of the input: a fixed frame (rigid), or an affine / similarity map such as a
+  haptic device → tracker registration (``ambfpp register points --method affine``). With a
+  non-rigid ``T_pre = [M a; 0 1]`` the object's *origin* is mapped by the affine map and its
+  *rotation* by the nearest rotation of M (polar decomposition, ``geometry.nearest_rotation``):
+  with ``T_in · T_post = (R, p)``, ``position = M p + a`` and ``rotation = polar(M) R``. For a
+  rigid ``T_pre`` this is exactly the matrix product.
+* ``T_world_tracker`` (rigid, metres) registers the tracker frame to the AMBF world.
+* ``S(s)`` is the world scale: AMBF worlds are often modelled in scaled units (s = 10: 1 m real
+  = 10 AMBF units). It multiplies translations only, *after* the whole rigid chain:
+  ``p_world = s · (T_world_tracker · T_pre · T_in · T_post) origin``; rotations are unchanged
+  (the meshes are assumed to be modelled in the scaled units already).
+
+AMBF cameras (chai3d) look along their **−x** axis with **+z** up (+y to the right), whereas the
+calibration side (OpenCV) gives camera frames with x right, y down, z forward. A camera whose
+chain ends in an OpenCV optical frame is commanded at ``T_world_cv · T_OPENCV_AMBFCAM``.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from pipelines import geometry
+from pipelines.errors import GeometryError
+
+#: Pose of AMBF's camera frame (x back, y right, z up) in the OpenCV camera frame (x right,
+#: y down, z forward): T_world_ambfcam = T_world_cv @ T_OPENCV_AMBFCAM.
+T_OPENCV_AMBFCAM = np.array([[0.0, 1.0, 0.0, 0.0],
+                             [0.0, 0.0, -1.0, 0.0],
+                             [-1.0, 0.0, 0.0, 0.0],
+                             [0.0, 0.0, 0.0, 1.0]])
+
+#: reasons an input pose is rejected, in the order they are checked
+REJECT_REASONS = ("hidden", "nan", "non_unit", "out_of_order")
+
+#: smallest |det| of an affine pre-transform's 3×3 block (a near-singular map is an error)
+AFFINE_MIN_DET = 1e-9
+
+
+@dataclass(frozen=True)
+class PoseChain:
+    """A precomputed chain ``S(scale) · T_world_tracker · T_pre · T_in · T_post``.
+
+    ``left`` (4, 4) = T_world_tracker · T_pre (affine in general), ``left_rotation`` (3, 3) =
+    R_world_tracker · polar(M_pre), ``T_post`` (4, 4) rigid, ``scale`` > 0, and ``pre_is_rigid``;
+    ``left_rot`` / ``post_rot`` are the same rotations as scipy ``Rotation`` objects for the
+    per-message fast path :func:`command_pose`. Build it with :func:`make_chain`.
+    """
+
+    left: np.ndarray
+    left_rotation: np.ndarray
+    T_post: np.ndarray
+    scale: float
+    pre_is_rigid: bool
+    left_rot: Rotation
+    post_rot: Rotation
+
+
+def make_chain(T_world_tracker=None, scale=1.0, T_pre=None, T_post=None):
+    """Validate the links of a plugin chain and precompute it.
+
+    T_world_tracker: (4, 4) rigid, metres (default identity). scale: finite > 0 (AMBF units per
+    metre). T_pre: (4, 4) rigid or affine (last row [0, 0, 0, 1], det(M) > 0); default identity.
+    T_post: (4, 4) rigid; default identity. Returns a :class:`PoseChain`. Raises GeometryError
+    naming the link that is wrong.
+    """
+    W = np.eye(4) if T_world_tracker is None else geometry.check_transform(T_world_tracker, name="T_world_tracker")
+    Q = np.eye(4) if T_post is None else geometry.check_transform(T_post, name="T_post")
+    try:
+        s = float(scale)
+    except (TypeError, ValueError):
+        raise GeometryError(f"scale: expected a number, got {scale!r}") from None
+    if not np.isfinite(s) or s <= 0:
+        raise GeometryError(f"scale: must be finite and > 0, got {scale!r}")
+    P, rigid = _check_pre(T_pre)
+    R_pre = P[:3, :3] if rigid else geometry.nearest_rotation(P[:3, :3])
+    left_rotation = geometry.check_rotation(W[:3, :3] @ R_pre)
+    return PoseChain(left=W @ P, left_rotation=left_rotation, T_post=Q, scale=s, pre_is_rigid=rigid,
+                     left_rot=Rotation.from_matrix(left_rotation), post_rot=Rotation.from_matrix(Q[:3, :3]))
+
+
+def _check_pre(T_pre):
+    """(T_pre, is_rigid): a rigid transform (re-orthonormalised) or a validated affine map."""
+    if T_pre is None:
+        return np.eye(4), True
+    try:
+        return geometry.check_transform(T_pre, name="T_pre"), True
+    except GeometryError:
+        pass
+    P = np.asarray(T_pre, dtype=np.float64)
+    if P.shape != (4, 4) or not np.all(np.isfinite(P)):
+        raise GeometryError(f"T_pre: expected a finite 4×4 matrix, got shape {P.shape}")
+    if np.abs(P[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        raise GeometryError(f"T_pre: last row must be [0, 0, 0, 1], got {P[3].tolist()}")
+    det = np.linalg.det(P[:3, :3])
+    if det <= AFFINE_MIN_DET:
+        what = "a reflection (det < 0)" if det < 0 else f"singular (det {det:.3g})"
+        raise GeometryError(f"T_pre: the affine map is {what}; it cannot carry a rotation")
+    return P, False
+
+
+def world_pose(chain, T_in):
+    """The commanded pose of an object, in AMBF world units.
+
+    chain: :class:`PoseChain`; T_in: (4, 4) rigid input pose (metres). Returns (4, 4) rigid:
+    rotation ``left_rotation · R(T_in · T_post)``, translation ``scale · (left · p)`` with p the
+    translation of ``T_in · T_post`` (see the module docstring for the affine case).
+    """
+    T = np.asarray(T_in, dtype=np.float64) @ chain.T_post
+    out = np.eye(4)
+    out[:3, :3] = chain.left_rotation @ T[:3, :3]
+    out[:3, 3] = chain.scale * (chain.left[:3, :3] @ T[:3, 3] + chain.left[:3, 3])
+    return out
+
+
+def command_pose(chain, position, quaternion_xyzw):
+    """:func:`world_pose` for one input given as position + unit quaternion, as position +
+    quaternion: the node's per-message path (about 90 µs here, against about 500 µs for the 4×4
+    route through the checked ``pipelines.geometry`` conversions).
+
+    position (3,) m; quaternion_xyzw (4,) unit (as :func:`check_input` returns it). Returns
+    (position (3,) in AMBF units, quaternion xyzw (4,) with w >= 0), equal to
+    ``geometry.transform_to_pose(world_pose(chain, T_in))``.
+    """
+    r_in = Rotation.from_quat(quaternion_xyzw)
+    p = r_in.apply(chain.T_post[:3, 3]) + position
+    p_world = chain.scale * (chain.left[:3, :3] @ p + chain.left[:3, 3])
+    return p_world, (chain.left_rot * r_in * chain.post_rot).as_quat(canonical=True)
+
+
+@dataclass(frozen=True)
+class InputCheck:
+    """Verdict on one incoming pose: ``reason`` None (accepted) or one of REJECT_REASONS, a
+    human ``detail``, and when accepted the ``position`` (3,) and normalised
+    ``quaternion_xyzw`` (4,); ``T`` is the same as a 4×4 transform."""
+
+    reason: object
+    detail: str = ""
+    position: np.ndarray = None
+    quaternion_xyzw: np.ndarray = None
+
+    @property
+    def accepted(self):
+        return self.reason is None
+
+    @property
+    def T(self):
+        return None if self.reason is not None else geometry.pose_to_transform(self.position, self.quaternion_xyzw)
+
+
+def check_input(position, quaternion_xyzw, stamp=None, last_stamp=None, tol=geometry.QUATERNION_TOL):
+    """Decide whether a tracker pose may drive an object.
+
+    position (3,) metres; quaternion_xyzw (4,); stamp: header stamp in integer nanoseconds (so
+    comparisons are exact; None for an unstamped ``geometry_msgs/Pose``); last_stamp: stamp of the
+    last accepted pose, same unit (None if none).
+    Checked in order: ``hidden`` (stamp exactly 0: the Atracsys bridge's "tool not visible"),
+    ``nan`` (any NaN/inf in position or quaternion), ``non_unit`` (| ‖q‖ − 1 | > tol,
+    ``geometry.check_quaternion``; within tol q is normalised), ``out_of_order`` (stamp <=
+    last_stamp). Returns an :class:`InputCheck`.
+    """
+    if stamp is not None and stamp == 0:
+        return InputCheck("hidden", "header.stamp is 0 (tool not visible)")
+    p = np.asarray(position, dtype=np.float64)
+    q = np.asarray(quaternion_xyzw, dtype=np.float64)
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        return InputCheck("nan", "position or orientation holds NaN/inf")
+    try:
+        q = geometry.check_quaternion(q, tol=tol)
+    except GeometryError as e:
+        return InputCheck("non_unit", str(e))
+    if stamp is not None and last_stamp is not None and stamp <= last_stamp:
+        return InputCheck("out_of_order", f"stamp {stamp * 1e-9:.9f} s <= last accepted {last_stamp * 1e-9:.9f} s")
+    return InputCheck(None, "", p, q)
