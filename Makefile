@@ -45,6 +45,7 @@ demo: setup
 bench: setup
 	$(PY) bench/registration.py
 	$(PY) bench/calibration.py
+	$(PY) bench/dataset.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .hypothesis

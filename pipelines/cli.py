@@ -162,6 +162,32 @@ def _video_board_poses(args):
     print(f"wrote {args.output}")
 
 
+def _package(args):
+    from .dataset.writer import package_session
+    res = package_session(args.session, args.output, compression=args.compression, shard_frames=args.shard_frames,
+                          resume=args.resume, labels=args.backend, progress=not args.no_progress)
+    print(res.summary())
+
+
+def _dataset_info(args):
+    from .dataset.tools import dataset_info
+    print(dataset_info(args.path))
+
+
+def _dataset_verify(args):
+    from .dataset.tools import verify_dataset
+    rep = verify_dataset(args.path)
+    print(rep)
+    return 0 if rep.ok else 2
+
+
+def _dataset_export_bop(args):
+    from .dataset.tools import export_bop
+    res = export_bop(args.path, args.out, camera_key=args.camera, split=args.split, image_format=args.format,
+                     depth_scale=args.depth_scale)
+    print(res.summary())
+
+
 def _demo(args):
     from .demo import run_demo
     print(run_demo(args.out))
@@ -343,6 +369,33 @@ def build_parser():
     bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
     bp.set_defaults(func=_video_board_poses)
 
+    pk = sub.add_parser("package", help="render labels for a session and write one HDF5 training set")
+    pk.add_argument("session", help="session.yaml (or its folder)")
+    pk.add_argument("-o", "--output", required=True, help="HDF5 file to write (train.h5)")
+    pk.add_argument("--compression", choices=["gzip", "lzf", "blosc-lz4", "zstd", "none"], default="gzip",
+                    help="gzip (default, any HDF5 reader), lzf, blosc-lz4 / zstd (readers need hdf5plugin), none")
+    pk.add_argument("--shard-frames", type=int, help="write shards of N frames plus a virtual-dataset master")
+    pk.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    pk.add_argument("--backend", choices=["pyrender", "raycast"], default="pyrender", help="label renderer")
+    pk.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pk.set_defaults(func=_package)
+
+    dsub = _group(sub, "dataset", "inspect, verify and export HDF5 training sets")
+    di = dsub.add_parser("info", help="layout, counts, sizes, conventions")
+    di.add_argument("path")
+    di.set_defaults(func=_dataset_info)
+    dv = dsub.add_parser("verify", help="shapes, NaN, quaternions, mask ids, every chunk readable (exit 2 if broken)")
+    dv.add_argument("path")
+    dv.set_defaults(func=_dataset_verify)
+    db = dsub.add_parser("export-bop", help="write the BOP layout (scene_camera/gt/gt_info, rgb, depth, mask_visib)")
+    db.add_argument("path")
+    db.add_argument("--out", required=True, help="BOP dataset folder")
+    db.add_argument("--camera", help="camera key (default: all)")
+    db.add_argument("--split", default="train", help="split name (default train)")
+    db.add_argument("--format", choices=["png", "jpg"], default="png", help="rgb image format")
+    db.add_argument("--depth-scale", type=float, default=0.1, help="mm per depth PNG unit (default 0.1)")
+    db.set_defaults(func=_dataset_export_bop)
+
     _add_extensions(sub)
 
     demo = sub.add_parser("demo", help="run the sample evaluation and write a report")
@@ -359,14 +412,14 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     warnings.showwarning = _show_warning
     try:
-        args.func(args)
+        rc = args.func(args)
     except AmbfppError as e:
         print(f"ambfpp: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:
         print(f"ambfpp: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)
         return 2
-    return 0
+    return rc or 0
 
 
 if __name__ == "__main__":

@@ -38,3 +38,18 @@ class AnalysisError(AmbfppError):
 class CameraError(AmbfppError):
     """Images, boards or views that cannot calibrate a camera (board never found, too few views,
     unreadable bag topic, inconsistent stereo pairs)."""
+
+
+class PluginError(AmbfppError):
+    """A plugin, replay or camera setting that cannot work (topics and files that do not pair up, no ROS
+    master, a camera that AMBF cannot represent)."""
+
+
+class RenderError(AmbfppError):
+    """A scene or camera that cannot be rendered into labels (unknown backend, camera without a
+    pinhole model, mesh without triangles, pose that is not a rigid transform)."""
+
+
+class DatasetError(AmbfppError):
+    """A training set that cannot be written, read or exported as asked (unknown compression, a
+    partial file from another session, a missing camera, a damaged or foreign HDF5 file)."""

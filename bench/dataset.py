@@ -1,0 +1,156 @@
+#!/usr/bin/env python3
+"""Training-set packager and loader speed, on realistic frames.
+
+Data: a synthetic session (pipelines.dataset.synthetic) of 100 frames of 640×480: RGB PNGs with
+the statistics of a camera image (blurred texture, shading, σ = 2 sensor noise), and labels
+of two objects (smooth sphere depth, object masks, occlusions, an untracked frame), made once
+and replayed from memory so the figures are the packager's, not the label renderer's.
+
+(b) package_session throughput (frames/s and MB/s of raw rgb + depth + mask, PNG decoding
+included) and file size for gzip (the default), lzf, blosc-lz4, zstd and none, beside a plain
+h5py write of the same arrays (already decoded, in memory) with gzip level 4 and one frame per
+chunk, timed in the same run. Target: the fast option ≥ 3× the plain gzip-4 throughput at
+≤ 1.3× its size.
+(c) FrameDataset random access (frames/s, every field) beside raw h5py slicing of the same
+datasets through open handles, same random order. Target: overhead ≤ 10 %.
+
+Prints Markdown. Each figure is the best of ``--repeat`` runs (default 2).
+"""
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from pipelines.dataset import FrameDataset, layout, package_session
+from pipelines.dataset.synthetic import sphere_labels, write_synthetic_session
+from pipelines.dataset.writer import read_rgb
+from pipelines.session import read_session
+
+N_FRAMES = 100
+SIZE = (640, 480)
+COMPRESSIONS = ("gzip", "lzf", "blosc-lz4", "zstd", "none")
+N_READS = 100
+
+
+def make_data(root):
+    """(session, {frame time: FrameLabels}, decoded arrays {rgb, depth, mask} for the baseline)."""
+    path = write_synthetic_session(root / "session", n_frames=N_FRAMES, size=SIZE, untracked=(2 * N_FRAMES // 5,))
+    session = read_session(path)
+    cam = session.cameras["left"]
+    labels = {float(cam.times[i]): fl for _, i, fl in sphere_labels(session, "left")}
+    arrays = {"rgb": np.stack([read_rgb(p, *SIZE) for p in cam.files]),
+              "depth": np.stack([labels[float(t)].depth for t in cam.times]),
+              "mask": np.stack([labels[float(t)].mask for t in cam.times])}
+    return session, labels, arrays
+
+
+def replay(labels):
+    """A labels callable for package_session that hands out the stored labels."""
+    def fn(session, key):
+        for i, t in enumerate(session.cameras[key].times):
+            yield key, i, labels[float(t)]
+    return fn
+
+
+def plain_gzip4(path, arrays):
+    """h5py, gzip level 4, one frame per chunk, frames written one by one; returns seconds."""
+    t0 = time.perf_counter()
+    with h5py.File(path, "w") as f:
+        ds = {k: f.create_dataset(k, shape=a.shape, dtype=a.dtype, chunks=(1,) + a.shape[1:], compression="gzip",
+                                  compression_opts=4) for k, a in arrays.items()}
+        for i in range(N_FRAMES):
+            for k, a in arrays.items():
+                ds[k][i] = a[i]
+    return time.perf_counter() - t0
+
+
+def bench_packager(root, session, labels, arrays, repeat):
+    raw_mb = sum(a.nbytes for a in arrays.values()) / 1e6
+    rows = []
+    base = min(plain_gzip4(root / "plain.h5", arrays) for _ in range(repeat))
+    base_size = (root / "plain.h5").stat().st_size
+    rows.append(("plain h5py gzip-4 (arrays in memory)", base, base_size))
+    for c in COMPRESSIONS:
+        best = None
+        for _ in range(repeat):
+            r = package_session(session, root / f"{c}.h5", compression=c, labels=replay(labels), progress=False)
+            best = r if best is None or r.seconds < best.seconds else best
+        rows.append((f"package_session {c}", best.seconds, best.bytes))
+    print(f"## (b) packager: {N_FRAMES} frames of {SIZE[0]}×{SIZE[1]} (rgb + depth + mask = {raw_mb:.0f} MB raw)\n")
+    print("| writer | frames/s | MB/s (raw) | file MB | × plain throughput | × plain size |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, sec, size in rows:
+        print(f"| {name} | {N_FRAMES / sec:.1f} | {raw_mb / sec:.0f} | {size / 1e6:.1f} | {base / sec:.2f} | "
+              f"{size / base_size:.2f} |")
+    fast = {name: (base / sec, size / base_size) for name, sec, size in rows if "blosc" in name or "zstd" in name}
+    print("\nTarget (fast option ≥ 3× throughput at ≤ 1.3× size): " + "; ".join(
+        f"{n.split()[-1]} {t:.1f}×, {s:.2f}× size: {'met' if t >= 3 and s <= 1.3 else 'NOT met'}"
+        for n, (t, s) in fast.items()))
+    print()
+
+
+def raw_reader(path):
+    """Open handles to every per-frame dataset of camera left; returns (file, read(i) function)."""
+    f = h5py.File(path, "r")
+    g = f["cameras/left"]
+    frame = {k: g[k] for k in layout.FRAME_DATASETS}
+    objects = {o: {k: g["objects"][o][k] for k in layout.OBJECT_DATASETS} for o in g["objects"]}
+
+    def read(i):
+        item = {k: ds[i] for k, ds in frame.items()}
+        item["objects"] = {o: {k: ds[i] for k, ds in d.items()} for o, d in objects.items()}
+        return item
+    return f, read
+
+
+def timed(read, order):
+    t0 = time.perf_counter()
+    for i in order:
+        read(int(i))
+    return time.perf_counter() - t0
+
+
+def bench_loader(root, repeat):
+    import hdf5plugin  # noqa: F401  (the raw reader of the blosc file needs it too)
+    order = np.random.default_rng(7).integers(0, N_FRAMES, N_READS)
+    print(f"## (c) loader: {N_READS} random frames, every field (rgb, depth, mask, time, 11 per-object datasets × 2)\n")
+    print("| file | raw h5py frames/s | FrameDataset frames/s | overhead |")
+    print("|---|---:|---:|---:|")
+    for c in ("gzip", "lzf", "blosc-lz4"):
+        path = root / f"{c}.h5"
+        f, raw = raw_reader(path)
+        ds = FrameDataset(path, "left")
+        ds[0]
+        raw(0)
+        t_raw = min(timed(raw, order) for _ in range(repeat))
+        t_ds = min(timed(ds.__getitem__, order) for _ in range(repeat))
+        f.close()
+        ds.close()
+        print(f"| {c} | {N_READS / t_raw:.0f} | {N_READS / t_ds:.0f} | {100 * (t_ds / t_raw - 1):+.1f} % |")
+    print("\nTarget: overhead ≤ 10 %. (FrameDataset reads the small per-frame datasets once per process, so"
+          " only the three images are read per item.)\n")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=2, help="runs per figure, the best is shown")
+    args = ap.parse_args(argv)
+    print(f"# training sets: packager and loader (python {platform.python_version()}, h5py {h5py.__version__}, "
+          f"HDF5 {h5py.version.hdf5_version}, {os.cpu_count()} CPUs)\n")
+    with tempfile.TemporaryDirectory(prefix="ambfpp-bench-dataset-") as tmp:
+        root = Path(tmp)
+        t0 = time.perf_counter()
+        session, labels, arrays = make_data(root)
+        print(f"(data made in {time.perf_counter() - t0:.1f} s)\n")
+        bench_packager(root, session, labels, arrays, args.repeat)
+        bench_loader(root, args.repeat)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""Reading side of the training sets (layout in :mod:`pipelines.dataset.layout`).
+
+Imports only numpy and h5py (and ``hdf5plugin``, lazily, when a file says it needs it), so a
+training machine without OpenGL, open3d, OpenCV, scipy or PyYAML can load the data:
+
+    >>> from pipelines.dataset import FrameDataset
+    >>> ds = FrameDataset("train.h5", camera="left")
+    >>> item = ds[0]          # {"rgb": (H, W, 3) uint8, "depth", "mask", "time", ...,
+    ...                       #  "objects": {"drill": {"T_cam_obj": (4, 4), ...}, ...}}
+
+The file is opened lazily, once per process (keyed by ``os.getpid()``), so the dataset can be
+handed to ``multiprocessing`` workers or a PyTorch ``DataLoader`` with ``num_workers > 0``:
+pickling it keeps the path and the options, never the h5py handle.
+"""
+
+import json
+import operator
+import os
+
+import h5py
+
+from ..errors import DatasetError
+from .layout import FRAME_DATASETS, IMAGE_DATASETS, OBJECT_DATASETS, SCHEMA, SCHEMA_VERSION, root_attrs_json
+
+FRAME_FIELDS = tuple(FRAME_DATASETS)
+OBJECT_FIELDS = tuple(OBJECT_DATASETS)
+
+
+def open_training_set(path, mode="r"):
+    """Open a training set with h5py after checking that it is one (root attribute ``schema``)
+    of a version this code reads; imports ``hdf5plugin`` first when the file's
+    ``requires_hdf5plugin`` attribute is set. Returns the open ``h5py.File``; raises
+    DatasetError for a missing, foreign or too new file, or a missing hdf5plugin."""
+    try:
+        f = h5py.File(path, mode)
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: cannot open as HDF5 ({e})") from None
+    try:
+        schema = f.attrs.get("schema")
+        if isinstance(schema, bytes):
+            schema = schema.decode()
+        if schema != SCHEMA:
+            raise DatasetError(f"{path}: not an AMBF++ training set (root attribute schema = {schema!r}, "
+                               f"expected {SCHEMA!r})")
+        version = int(f.attrs.get("schema_version", -1))
+        if not 1 <= version <= SCHEMA_VERSION:
+            raise DatasetError(f"{path}: schema_version {version} is not one this version reads "
+                               f"(1…{SCHEMA_VERSION}); update ambfpp")
+        if bool(f.attrs.get("requires_hdf5plugin", False)):
+            name = root_attrs_json(f.attrs, "compression").get("name")
+            try:
+                import hdf5plugin  # noqa: F401  (registers the blosc / zstd filters)
+            except ImportError:
+                raise DatasetError(f"{path}: compressed with {name}, which needs the hdf5plugin package "
+                                   "(pip install hdf5plugin)") from None
+    except BaseException:
+        f.close()
+        raise
+    return f
+
+
+def _text(value):
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+class FrameDataset:
+    """Map-style dataset of one camera's frames in a training set.
+
+    path: the .h5 file (a single file or a sharded set's master). camera: camera key
+    (``/cameras/<camera>``). fields: names to load, from FRAME_FIELDS (rgb, depth, mask, time,
+    source_index) and OBJECT_FIELDS (present, T_cam_obj, quaternion_xyzw, translation_m,
+    visib_fract, px_count_visib, px_count_all, bbox, bbox_obj, keypoints_px,
+    keypoints_visible), the latter for every object; None loads all. transform: a callable
+    applied to each item before it is returned.
+
+    ``ds[i]`` returns a dict of numpy values: the frame fields, and ``"objects"`` →
+    {object name → {field → array}} (shapes and units in :mod:`pipelines.dataset.layout`).
+    The small per-frame datasets are read into memory once per process; images are read
+    frame by frame. Attributes: ``camera``, ``object_ids`` {name: mask id},
+    ``keypoint_names`` {name: [names]}, ``camera_info`` (K, P, R, distortion,
+    distortion_model, image_size, rectified), ``attrs`` (root attributes, JSON decoded).
+    """
+
+    def __init__(self, path, camera="left", fields=None, transform=None):
+        self.path = os.fspath(path)
+        self.camera = str(camera)
+        if fields is None:
+            fields = FRAME_FIELDS + OBJECT_FIELDS
+        fields = tuple(fields)
+        unknown = [f for f in fields if f not in FRAME_FIELDS and f not in OBJECT_FIELDS]
+        if unknown:
+            raise DatasetError(f"unknown field(s) {', '.join(map(repr, unknown))}; expected some of "
+                               f"{', '.join(FRAME_FIELDS + OBJECT_FIELDS)}")
+        if transform is not None and not callable(transform):
+            raise DatasetError(f"transform must be callable, got {type(transform).__name__}")
+        self.fields = fields
+        self.transform = transform
+        self._file = self._pid = None
+        with open_training_set(self.path) as f:
+            if "shards" in f.attrs:             # HDF5 would read a missing shard as fill values
+                folder = os.path.dirname(os.path.abspath(self.path))
+                missing = [s for s in root_attrs_json(f.attrs, "shards") if not os.path.exists(os.path.join(folder, s))]
+                if missing:
+                    raise DatasetError(f"{self.path}: shard file(s) {', '.join(missing)} missing (expected beside it)")
+            cameras = list(f["cameras"]) if "cameras" in f else []
+            if self.camera not in cameras:
+                raise DatasetError(f"{self.path}: no camera {self.camera!r} (cameras: {', '.join(cameras) or 'none'})")
+            g = f["cameras"][self.camera]
+            self._n = int(g["time"].shape[0])
+            self.attrs = {k: self._attr(f.attrs, k) for k in f.attrs}
+            self.camera_info = {k: self._attr(g.attrs, k) for k in
+                                ("K", "P", "R", "distortion", "distortion_model", "image_size", "rectified")
+                                if k in g.attrs}
+            objects = g["objects"]
+            self.object_ids = {name: int(objects[name].attrs["id"]) for name in
+                               sorted(objects, key=lambda n: int(objects[n].attrs["id"]))}
+            self.keypoint_names = {name: list(self._attr(objects[name].attrs, "keypoint_names"))
+                                   for name in self.object_ids}
+
+    @staticmethod
+    def _attr(attrs, key):
+        value = attrs[key]
+        if isinstance(value, (bytes, str)):
+            text = _text(value)
+            if text[:1] in "[{":
+                try:
+                    return json.loads(text)
+                except ValueError:
+                    return text
+            return text
+        return value
+
+    def __len__(self):
+        return self._n
+
+    # ------------------------------------------------------------------ per-process handle
+    def _open(self):
+        """Open the file in this process (once) and read the small per-frame datasets."""
+        f = open_training_set(self.path)
+        g = f["cameras"][self.camera]
+        frame = [k for k in self.fields if k in FRAME_DATASETS]
+        obj = [k for k in self.fields if k in OBJECT_DATASETS]
+        self._images = {k: g[k] for k in frame if k in IMAGE_DATASETS}
+        self._small = {k: g[k][()] for k in frame if k not in IMAGE_DATASETS}
+        self._objects = {name: {k: g["objects"][name][k][()] for k in obj} for name in self.object_ids}
+        self._file, self._pid = f, os.getpid()
+
+    def _ensure_open(self):
+        if self._file is None or self._pid != os.getpid():
+            self._open()
+
+    def close(self):
+        """Close this process's file handle (it reopens on the next item)."""
+        if self._file is not None and self._pid == os.getpid():
+            self._file.close()
+        self._file = self._pid = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        for key in ("_file", "_pid", "_images", "_small", "_objects"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._file = self._pid = None
+
+    # ------------------------------------------------------------------ items
+    def __getitem__(self, index):
+        try:
+            i = operator.index(index)
+        except TypeError:
+            raise TypeError(f"FrameDataset indices must be integers, got {type(index).__name__}") from None
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(f"frame {index} out of range for {self._n} frames")
+        self._ensure_open()
+        item = {k: ds[i] for k, ds in self._images.items()}
+        item.update({k: a[i].copy() for k, a in self._small.items()})
+        if self._objects and next(iter(self._objects.values())):
+            item["objects"] = {name: {k: a[i].copy() for k, a in fields.items()}
+                               for name, fields in self._objects.items()}
+        return self.transform(item) if self.transform is not None else item
+
+    def __repr__(self):
+        return (f"FrameDataset({self.path!r}, camera={self.camera!r}, {self._n} frames, "
+                f"objects={list(self.object_ids)})")

@@ -1,0 +1,531 @@
+"""Tools for training sets: a summary (:func:`dataset_info`), an integrity check that reads every
+chunk (:func:`verify_dataset`) and an export to the BOP layout (:func:`export_bop`).
+
+BOP (Hodaň et al., "BOP: Benchmark for 6D Object Pose Estimation", ECCV 2018; format as in
+bop_toolkit's docs/bop_datasets_format.md, BOP-scenewise): per scene ``scene_camera.json``
+(``cam_K`` row-major, ``depth_scale``: depth PNG × depth_scale = mm), ``scene_gt.json``
+(``obj_id``, ``cam_R_m2c`` row-major, ``cam_t_m2c`` in mm), ``scene_gt_info.json``
+(``bbox_obj``, ``bbox_visib``, ``px_count_all``, ``px_count_valid``, ``px_count_visib``,
+``visib_fract``), ``rgb/{im_id:06d}.png|jpg``, ``depth/{im_id:06d}.png`` (uint16) and
+``mask_visib/{im_id:06d}_{gt_id:06d}.png``.
+"""
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import DatasetError
+from . import layout as L
+from .loader import open_training_set
+
+#: tolerances of verify_dataset
+ROTATION_TOL = 1e-6
+QUATERNION_NORM_TOL = 1e-6
+#: frames listed in a verify message
+SHOW_FRAMES = 5
+
+
+def _text(v):
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _mb(n):
+    return f"{n / 1e6:.1f} MB"
+
+
+# --------------------------------------------------------------------------- sizes
+def _sources(ds, folder):
+    """(file path, dataset name) of the sources of a virtual dataset."""
+    return [(folder / s.file_name, s.dset_name) for s in ds.virtual_sources()]
+
+
+def _storage_bytes(ds, folder):
+    """Bytes a dataset takes on disk (a virtual dataset: the sum over its sources)."""
+    if not ds.is_virtual:
+        return ds.id.get_storage_size()
+    total = 0
+    for fname, dname in _sources(ds, folder):
+        with h5py.File(fname, "r") as f:
+            total += f[dname].id.get_storage_size()
+    return total
+
+
+def _files_of(f, path):
+    """The files of a training set: [path] or [master, shards...]."""
+    path = Path(path)
+    shards = L.root_attrs_json(f.attrs, "shards") if "shards" in f.attrs else []
+    return [path] + [path.parent / s for s in shards]
+
+
+def _frame_datasets(g):
+    """(relative name, dataset) of every per-frame dataset of a camera group, in layout order."""
+    out = [(name, g[name]) for name in L.FRAME_DATASETS if name in g]
+    for oname in g["objects"]:
+        og = g["objects"][oname]
+        out += [(f"objects/{oname}/{name}", og[name]) for name in L.OBJECT_DATASETS if name in og]
+    return out
+
+
+# --------------------------------------------------------------------------- info
+def dataset_info(path):
+    """A text summary of a training set: files and sizes, schema and creator, the source session,
+    compression (and whether readers need hdf5plugin), units and conventions, objects ↔ mask
+    ids, stereo, and per camera the frame count, intrinsics, per-object presence and every
+    dataset's shape, dtype, chunks and size on disk."""
+    path = Path(path)
+    with open_training_set(path) as f:
+        a = f.attrs
+        comp = L.root_attrs_json(a, "compression")
+        files = _files_of(f, path)
+        sizes = [p.stat().st_size if p.exists() else 0 for p in files]
+        need = "readers must `import hdf5plugin`" if a.get("requires_hdf5plugin") else "readable by plain h5py"
+        opts = ", ".join(f"{k} {v}" for k, v in comp.get("options", {}).items())
+        lines = [f"{path}: AMBF++ training set (schema {_text(a['schema'])} v{int(a['schema_version'])}), "
+                 f"written by {_text(a['creator'])} {_text(a['creator_version'])} at {_text(a['created_utc'])}"
+                 + ("" if a.get("complete") else "  [INCOMPLETE]"),
+                 f"session: {_text(a['session_name'])} (hash {_text(a['session_hash'])[:16]}…), "
+                 f"labels: {_text(a['labels_source'])}",
+                 f"compression: {comp['name']} ({opts or 'no options'}{', shuffle' if comp.get('shuffle') else ''}"
+                 f"{', fletcher32' if comp.get('fletcher32') else ''}); {need}"]
+        if len(files) > 1:
+            lines.append(f"files: master + {len(files) - 1} shards of {int(a['shard_frames'])} frames, "
+                         f"{_mb(sum(sizes))} in all")
+        else:
+            lines.append(f"file size: {_mb(sizes[0])}")
+        lines.append("units: " + ", ".join(f"{k} {v}" for k, v in L.root_attrs_json(a, "units").items()))
+        lines.append("conventions:")
+        lines += [f"  {k}: {v}" for k, v in L.root_attrs_json(a, "conventions").items()]
+        lines.append("objects (mask id): " + ", ".join(f"{n} {i}" for n, i in L.root_attrs_json(a, "objects").items()))
+        if "stereo" in f:
+            st = f["stereo"]
+            lines.append(f"stereo: {_text(st.attrs.get('left_camera', ''))} → {_text(st.attrs.get('right_camera', ''))}, "
+                         f"baseline {float(st['baseline_m'][()]) * 1e3:.2f} mm (T_right_left, R, T in /stereo)")
+        for key, g in f["cameras"].items():
+            K = g.attrs["K"]
+            W, H = (int(v) for v in g.attrs["image_size"])
+            n = g["time"].shape[0]
+            kind = "rectified" if g.attrs["rectified"] else f"raw, {_text(g.attrs['distortion_model'])} distortion"
+            t = g["time"][()]
+            span = f", {t[0]:.3f}…{t[-1]:.3f} s" if n else ""
+            lines.append(f"camera {key}: {n} frames, {W}×{H} px ({kind}), fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} "
+                         f"cx {K[0, 2]:.2f} cy {K[1, 2]:.2f}{span}")
+            for oname, og in g["objects"].items():
+                present = og["present"][()]
+                seen = og["visib_fract"][()] > 0
+                kps = json.loads(_text(og.attrs["keypoint_names"]))
+                lines.append(f"  {oname} (id {int(og.attrs['id'])}): pose in {int(present.sum())}/{n} frames, "
+                             f"visible in {int(seen.sum())}, keypoints {', '.join(kps) or 'none'}")
+            lines.append(f"  {'dataset':14s} {'shape':20s} {'dtype':8s} {'chunks':18s} {'on disk':>10s} {'ratio':>7s}")
+            for name in L.FRAME_DATASETS:
+                ds = g[name]
+                stored = _storage_bytes(ds, path.parent)
+                chunks = "virtual" if ds.is_virtual else str(ds.chunks)
+                ratio = f"{ds.size * ds.dtype.itemsize / stored:.2f}" if stored else "-"
+                lines.append(f"  {name:14s} {str(ds.shape):20s} {str(ds.dtype):8s} {chunks:18s} {_mb(stored):>10s} {ratio:>7s}")
+            for oname, og in g["objects"].items():
+                stored = sum(_storage_bytes(og[k], path.parent) for k in L.OBJECT_DATASETS)
+                lines.append(f"  objects/{oname}: {len(L.OBJECT_DATASETS)} datasets ({', '.join(L.OBJECT_DATASETS)}), "
+                             f"{n} rows, {stored / 1e3:.1f} kB")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- verify
+@dataclass
+class Problem:
+    """One finding of verify_dataset: file, dataset path, frame (first frame concerned, or None)
+    and what is wrong."""
+
+    file: str
+    dataset: str
+    frame: object
+    message: str
+
+    def __str__(self):
+        where = f" frame {self.frame}" if self.frame is not None else ""
+        return f"{self.file}:{self.dataset}{where}: {self.message}"
+
+
+@dataclass
+class VerifyReport:
+    """Result of verify_dataset: ``ok``, ``problems`` (list of :class:`Problem`), ``files``
+    checked, ``n_frames`` {camera: N}, ``chunks_read`` and ``bytes_read`` (decompressed)."""
+
+    path: Path
+    problems: list = field(default_factory=list)
+    files: list = field(default_factory=list)
+    n_frames: dict = field(default_factory=dict)
+    chunks_read: int = 0
+    bytes_read: int = 0
+
+    @property
+    def ok(self):
+        return not self.problems
+
+    def add(self, file, dataset, frame, message):
+        self.problems.append(Problem(str(file), dataset, frame, message))
+
+    def __str__(self):
+        head = (f"{self.path}: {'OK' if self.ok else f'BROKEN ({len(self.problems)} problem(s))'} — "
+                f"{len(self.files)} file(s), frames {', '.join(f'{k} {n}' for k, n in self.n_frames.items())}, "
+                f"{self.chunks_read} chunks read ({_mb(self.bytes_read)})")
+        return "\n".join([head] + [f"  {p}" for p in self.problems])
+
+
+def _bad_frames(report, file, dataset, first, bad, message):
+    """Add one problem for the frames where ``bad`` (N,) is True (nothing when none is)."""
+    idx = np.flatnonzero(bad)
+    if idx.size:
+        shown = ", ".join(str(first + i) for i in idx[:SHOW_FRAMES]) + (" …" if idx.size > SHOW_FRAMES else "")
+        report.add(file, dataset, int(first + idx[0]), f"{message} in {idx.size} frame(s): {shown}")
+
+
+def _read_chunked(report, file, ds, name, first):
+    """Read a small per-frame dataset chunk by chunk; None (and a problem per bad chunk) when
+    a chunk does not read."""
+    n = ds.shape[0]
+    step = ds.chunks[0] if ds.chunks else max(n, 1)
+    out, ok = np.empty(ds.shape, ds.dtype), True
+    for a in range(0, n, step):
+        b = min(a + step, n)
+        try:
+            out[a:b] = ds[a:b]
+        except (OSError, RuntimeError) as e:
+            report.add(file, name, first + a, f"chunk of frames {first + a}–{first + b - 1} does not read ({e})")
+            ok = False
+        report.chunks_read += 1
+        report.bytes_read += out[a:b].nbytes
+    return out if ok else None
+
+
+def _check_shapes(report, file, g, key, n):
+    W, H = (int(v) for v in g.attrs["image_size"])
+    for name, ds in _frame_datasets(g):
+        spec = L.FRAME_DATASETS.get(name) or L.OBJECT_DATASETS[name.rsplit("/", 1)[1]]
+        nk = len(json.loads(_text(g[name].parent.attrs.get("keypoint_names", "[]")))) if "/" in name else 0
+        want = (n,) + L.dataset_shape(spec[1], H, W, nk)
+        if ds.shape != want or ds.dtype != np.dtype(spec[0]):
+            report.add(file, f"/cameras/{key}/{name}", None,
+                       f"expected {np.dtype(spec[0])} {want}, found {ds.dtype} {ds.shape}")
+
+
+def _check_poses(report, file, base, first, present, T, q, t):
+    from ..geometry import quat_to_matrix
+    finite = np.isfinite(T).all(axis=(1, 2))
+    _bad_frames(report, file, base + "T_cam_obj", first, present & ~finite, "NaN or infinite pose of a present object")
+    _bad_frames(report, file, base + "T_cam_obj", first, ~present & ~np.isnan(T).all(axis=(1, 2)),
+                "pose values where the object is absent (expected NaN)")
+    ok = present & finite
+    if ok.any():
+        R = T[ok, :3, :3]
+        err = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        bad = np.zeros(len(T), bool)
+        bad[ok] = (err > ROTATION_TOL) | (np.linalg.det(R) <= 0) | (np.abs(T[ok, 3] - [0, 0, 0, 1]).max(axis=1) > 0)
+        _bad_frames(report, file, base + "T_cam_obj", first, bad, "not a rigid transform")
+    qn = np.linalg.norm(q, axis=1)
+    bad_q = present & ~(np.abs(qn - 1) <= QUATERNION_NORM_TOL)
+    _bad_frames(report, file, base + "quaternion_xyzw", first, bad_q, f"quaternion norm off 1 by > {QUATERNION_NORM_TOL:g}")
+    good = ok & ~bad_q
+    if good.any():
+        dR = np.abs(quat_to_matrix(q[good]) - T[good, :3, :3]).max(axis=(1, 2))
+        bad = np.zeros(len(T), bool)
+        bad[good] = dR > 1e-6
+        _bad_frames(report, file, base + "quaternion_xyzw", first, bad, "quaternion does not match T_cam_obj")
+    bad_t = present & ~(np.abs(t - T[:, :3, 3]) <= 1e-12).all(axis=1)
+    _bad_frames(report, file, base + "translation_m", first, bad_t, "translation_m differs from T_cam_obj")
+
+
+def _check_boxes(report, file, base, first, present, small, W, H):
+    for name in ("bbox", "bbox_obj"):
+        b = small[name]
+        none = (b == -1).all(axis=1)
+        inside = (b[:, 0] >= 0) & (b[:, 1] >= 0) & (b[:, 2] > 0) & (b[:, 3] > 0) & \
+                 (b[:, 0] + b[:, 2] <= W) & (b[:, 1] + b[:, 3] <= H)
+        _bad_frames(report, file, base + name, first, ~(none | inside), f"box outside the {W}×{H} image")
+    vf = small["visib_fract"]
+    _bad_frames(report, file, base + "visib_fract", first, ~((vf >= 0) & (vf <= 1)), "visib_fract outside [0, 1]")
+    pv, pa = small["px_count_visib"].astype(np.int64), small["px_count_all"].astype(np.int64)
+    expect = np.where(pa > 0, pv / np.maximum(pa, 1), 0.0)
+    _bad_frames(report, file, base + "visib_fract", first, np.abs(vf - expect) > 1e-5,
+                "visib_fract differs from px_count_visib / px_count_all")
+    _bad_frames(report, file, base + "bbox", first, (pv > 0) == (small["bbox"] == -1).all(axis=1),
+                "bbox does not agree with px_count_visib (box iff visible pixels)")
+    _bad_frames(report, file, base + "px_count_visib", first, ~present & (pv > 0), "visible pixels of an absent object")
+    kp = small["keypoints_px"]
+    if kp.size:
+        _bad_frames(report, file, base + "keypoints_px", first, ~present & ~np.isnan(kp).all(axis=(1, 2)),
+                    "keypoints of an absent object (expected NaN)")
+        _bad_frames(report, file, base + "keypoints_px", first, np.isinf(kp).any(axis=(1, 2)), "infinite keypoint")
+
+
+def _verify_camera(report, file, f, key, ids):
+    g = f["cameras"][key]
+    first = int(g.attrs.get("first_frame", 0))
+    n = g["time"].shape[0]
+    W, H = (int(v) for v in g.attrs["image_size"])
+    if int(g.attrs.get("frames_done", -1)) != n:
+        report.add(file, f"/cameras/{key}", None, f"frames_done {int(g.attrs.get('frames_done', -1))} of {n} frames")
+    if not np.isfinite(g.attrs["K"]).all():
+        report.add(file, f"/cameras/{key}", None, "K is not finite")
+    _check_shapes(report, file, g, key, n)
+    small = {}
+    for name, ds in _frame_datasets(g):
+        if name in L.IMAGE_DATASETS or 0 in ds.shape[1:]:
+            small[name] = None if name in L.IMAGE_DATASETS else np.zeros(ds.shape, ds.dtype)
+            continue
+        small[name] = _read_chunked(report, file, ds, f"/cameras/{key}/{name}", first)
+    t = small.get("time")
+    if t is not None:
+        _bad_frames(report, file, f"/cameras/{key}/time", first, ~np.isfinite(t), "time not finite")
+        _bad_frames(report, file, f"/cameras/{key}/time", first, np.r_[False, np.diff(t) < 0], "time goes backwards")
+    objects = list(g["objects"])
+    present = {}
+    for oname in objects:
+        base = f"/cameras/{key}/objects/{oname}/"
+        part = {k: small.get(f"objects/{oname}/{k}") for k in L.OBJECT_DATASETS}
+        if any(v is None for v in part.values()):
+            continue
+        present[oname] = part["present"]
+        _check_poses(report, file, base, first, part["present"], part["T_cam_obj"], part["quaternion_xyzw"],
+                     part["translation_m"])
+        _check_boxes(report, file, base, first, part["present"], part, W, H)
+    id_of = {o: int(g["objects"][o].attrs["id"]) for o in objects}
+    declared = np.zeros(65536, bool)
+    declared[[0, *ids]] = True
+    depth_bad, mask_bad, count_bad = (np.zeros(n, bool) for _ in range(3))
+    absent_seen = {o: np.zeros(n, bool) for o in present}
+    for i in range(n):
+        frame = {}
+        for name in L.IMAGE_DATASETS:
+            try:
+                frame[name] = g[name][i]
+            except (OSError, RuntimeError) as e:
+                report.add(file, f"/cameras/{key}/{name}", first + i, f"chunk does not read ({e})")
+                continue
+            report.chunks_read += 1
+            report.bytes_read += frame[name].nbytes
+        if "depth" in frame:
+            d = frame["depth"]
+            depth_bad[i] = not (np.isfinite(d).all() and (d >= 0).all())
+        if "mask" in frame:
+            counts = np.bincount(frame["mask"].ravel(), minlength=65536)
+            mask_bad[i] = bool((counts[~declared] > 0).any())
+            for o, p in present.items():
+                c = counts[id_of[o]]
+                absent_seen[o][i] = c > 0 and not p[i]
+                pv = small[f"objects/{o}/px_count_visib"]
+                count_bad[i] |= pv is not None and c != pv[i]
+    _bad_frames(report, file, f"/cameras/{key}/depth", first, depth_bad, "NaN, infinite or negative depth")
+    _bad_frames(report, file, f"/cameras/{key}/mask", first, mask_bad, f"mask ids outside the declared {sorted(ids)}")
+    _bad_frames(report, file, f"/cameras/{key}/mask", first, count_bad, "mask pixel counts differ from px_count_visib")
+    for o, bad in absent_seen.items():
+        _bad_frames(report, file, f"/cameras/{key}/mask", first, bad, f"mask shows {o}, which is absent")
+    return n
+
+
+def _verify_root(report, file, f):
+    a = f.attrs
+    for key in ("schema", "schema_version", "creator", "creator_version", "session_hash", "units", "conventions",
+                "objects", "cameras", "compression", "layout", "complete"):
+        if key not in a:
+            report.add(file, "/", None, f"root attribute {key} missing")
+    if not a.get("complete", False):
+        report.add(file, "/", None, "the file is not complete (complete = False: an unfinished write)")
+    try:
+        objects = L.root_attrs_json(a, "objects")
+        cameras = L.root_attrs_json(a, "cameras")
+    except (KeyError, ValueError) as e:
+        report.add(file, "/", None, f"objects / cameras attributes do not decode ({e})")
+        return [], []
+    ids = list(objects.values())
+    if len(set(ids)) != len(ids) or not all(isinstance(i, int) and 1 <= i <= 65535 for i in ids):
+        report.add(file, "/", None, f"object ids must be unique integers 1…65535, got {objects}")
+    missing = [c for c in cameras if c not in f.get("cameras", {})]
+    if missing:
+        report.add(file, "/cameras", None, f"camera group(s) {', '.join(missing)} missing")
+    return [c for c in cameras if c not in missing], [i for i in ids if isinstance(i, int) and 1 <= i <= 65535]
+
+
+def _verify_master(report, path, f, cameras):
+    """A master: every per-frame dataset is virtual, its sources exist and cover all frames."""
+    for key in cameras:
+        g = f["cameras"][key]
+        n = g["time"].shape[0]
+        for name, ds in _frame_datasets(g):
+            full = f"/cameras/{key}/{name}"
+            if 0 in ds.shape[1:]:
+                continue
+            if not ds.is_virtual:
+                report.add(path.name, full, None, "a master's per-frame dataset should be virtual")
+                continue
+            covered = np.zeros(n, bool)
+            for vs in ds.virtual_sources():
+                src = path.parent / vs.file_name
+                lo, hi = vs.vspace.get_select_bounds()
+                if not src.exists():
+                    report.add(path.name, full, int(lo[0]), f"source shard {vs.file_name} is missing")
+                    continue
+                covered[lo[0]:hi[0] + 1] = True
+            _bad_frames(report, path.name, full, 0, ~covered, "no shard provides these frames")
+
+
+def verify_dataset(path):
+    """Check a training set (and its shards) end to end; returns a :class:`VerifyReport`.
+
+    Checks: root attributes (schema, units, conventions, object ids unique in 1…65535,
+    complete); per camera every per-frame dataset has N rows and the layout's dtype and shape;
+    every chunk of every dataset is read (the Fletcher-32 checksum catches damaged bytes: the
+    problem names the dataset and the frame); depth finite and ≥ 0; mask ids ⊂ declared ids,
+    mask pixel counts = px_count_visib, no pixels of an absent object; poses rigid (|RᵀR − I| ≤
+    1e-6, det > 0, last row 0 0 0 1) and NaN when absent; quaternion norms within 1e-6 of 1 and
+    matching T_cam_obj; translation_m = T_cam_obj[:3, 3]; boxes inside the image or −1;
+    visib_fract in [0, 1] and = px_count_visib / px_count_all; time finite and non-decreasing.
+    A master is checked for virtual datasets whose shards exist and cover every frame, and each
+    shard is verified as a file.
+    """
+    path = Path(path)
+    report = VerifyReport(path)
+    try:
+        f = open_training_set(path)
+    except DatasetError as e:
+        report.add(path.name, "/", None, str(e))
+        return report
+    with f:
+        report.files.append(path)
+        cameras, ids = _verify_root(report, path.name, f)
+        shards = L.root_attrs_json(f.attrs, "shards") if "shards" in f.attrs else []
+        if shards:
+            _verify_master(report, path, f, cameras)
+            for key in cameras:
+                report.n_frames[key] = f["cameras"][key]["time"].shape[0]
+        else:
+            for key in cameras:
+                report.n_frames[key] = _verify_camera(report, path.name, f, key, ids)
+    for name in shards:
+        sp = path.parent / name
+        if not sp.exists():
+            continue                         # reported by _verify_master
+        try:
+            sf = open_training_set(sp)
+        except DatasetError as e:
+            report.add(name, "/", None, str(e))
+            continue
+        with sf:
+            report.files.append(sp)
+            s_cameras, s_ids = _verify_root(report, name, sf)
+            for key in s_cameras:
+                _verify_camera(report, name, sf, key, ids)
+    return report
+
+
+# --------------------------------------------------------------------------- BOP export
+@dataclass
+class BopExport:
+    """Result of export_bop: ``out_dir``, ``scenes`` {camera: scene folder}, ``n_images``,
+    ``n_instances`` (ground-truth entries), ``warnings`` (e.g. distorted images)."""
+
+    out_dir: Path
+    scenes: dict
+    n_images: int
+    n_instances: int
+    warnings: list = field(default_factory=list)
+
+    def summary(self):
+        lines = [f"{self.out_dir}: BOP scenes {', '.join(f'{k} → {p.name}' for k, p in self.scenes.items())}, "
+                 f"{self.n_images} images, {self.n_instances} object instances"]
+        return "\n".join(lines + [f"warning: {w}" for w in self.warnings])
+
+
+def _json_dump(path, doc):
+    """JSON with one line per top-level key (image id), as bop_toolkit writes it."""
+    from ..io import atomic_write
+    body = ",\n".join(f"  {json.dumps(str(k))}: {json.dumps(v)}" for k, v in doc.items())
+    atomic_write(path, "{\n" + body + "\n}\n")
+
+
+def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
+    import cv2
+    g = f["cameras"][key]
+    n = g["time"].shape[0]
+    for sub in ("rgb", "depth", "mask_visib"):
+        (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+    K = np.asarray(g.attrs["K"], float)
+    small = {o: {k: g["objects"][o][k][()] for k in ("present", "T_cam_obj", "bbox", "bbox_obj", "px_count_all",
+                                                        "px_count_visib", "visib_fract")} for o in objects}
+    scene_camera, scene_gt, scene_gt_info = {}, {}, {}
+    n_inst = 0
+    ext = ".jpg" if image_format == "jpg" else ".png"
+    for i in range(n):
+        rgb, depth, mask = g["rgb"][i], g["depth"][i], g["mask"][i]
+        cv2.imwrite(str(scene_dir / "rgb" / f"{i:06d}{ext}"), np.ascontiguousarray(rgb[:, :, ::-1]),
+                    [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".jpg" else [])
+        d = np.where(np.isfinite(depth) & (depth > 0), depth, 0) * 1e3 / depth_scale
+        if d.max(initial=0) > 65535:
+            raise DatasetError(f"camera {key} frame {i}: depth up to {depth.max():.3f} m does not fit a uint16 PNG at "
+                               f"depth_scale {depth_scale} mm; pass a larger depth_scale")
+        cv2.imwrite(str(scene_dir / "depth" / f"{i:06d}.png"), np.round(d).astype(np.uint16))
+        scene_camera[str(i)] = {"cam_K": K.ravel().tolist(), "depth_scale": float(depth_scale)}
+        gts, infos = [], []
+        for oname, oid in objects.items():
+            s = small[oname]
+            if not s["present"][i]:
+                continue
+            T = s["T_cam_obj"][i]
+            gts.append({"cam_R_m2c": T[:3, :3].ravel().tolist(), "cam_t_m2c": (T[:3, 3] * 1e3).tolist(), "obj_id": int(oid)})
+            infos.append({"bbox_obj": s["bbox_obj"][i].tolist(), "bbox_visib": s["bbox"][i].tolist(),
+                          "px_count_all": int(s["px_count_all"][i]), "px_count_valid": int(s["px_count_all"][i]),
+                          "px_count_visib": int(s["px_count_visib"][i]), "visib_fract": float(s["visib_fract"][i])})
+            cv2.imwrite(str(scene_dir / "mask_visib" / f"{i:06d}_{len(gts) - 1:06d}.png"),
+                        np.where(mask == oid, 255, 0).astype(np.uint8))
+        scene_gt[str(i)], scene_gt_info[str(i)] = gts, infos
+        n_inst += len(gts)
+    _json_dump(scene_dir / "scene_camera.json", scene_camera)
+    _json_dump(scene_dir / "scene_gt.json", scene_gt)
+    _json_dump(scene_dir / "scene_gt_info.json", scene_gt_info)
+    W, H = (int(v) for v in g.attrs["image_size"])
+    cam_json = {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": float(depth_scale), "fx": K[0, 0], "fy": K[1, 1],
+                "height": H, "width": W}
+    return n, n_inst, cam_json
+
+
+def export_bop(path, out_dir, camera_key=None, split="train", image_format="png", depth_scale=0.1):
+    """Export a training set to the BOP-scenewise layout (see the module docstring).
+
+    path: the .h5 file; out_dir: the BOP dataset folder; camera_key: one camera, or None for
+    all (scene ids 1, 2, … in the file's camera order; scene folders ``out_dir/<split>/
+    <scene_id:06d>``); image_format: "png" or "jpg"; depth_scale: mm per depth PNG unit
+    (0.1 mm → up to 6.5 m). Object ids are the mask ids; translations in mm; only objects
+    with a pose in a frame are listed for it; ``px_count_valid`` = ``px_count_all`` (every
+    pixel of a rendered silhouette has rendered depth). Writes ``camera.json`` (one camera) or
+    ``camera_<key>.json``, and ``ambfpp_export.json`` (source, cameras ↔ scene ids, object
+    names ↔ ids). Returns a :class:`BopExport`."""
+    if image_format not in ("png", "jpg"):
+        raise DatasetError(f"image_format must be png or jpg, got {image_format!r}")
+    if not depth_scale > 0:
+        raise DatasetError(f"depth_scale must be > 0 mm, got {depth_scale!r}")
+    out_dir = Path(out_dir)
+    with open_training_set(path) as f:
+        cameras = L.root_attrs_json(f.attrs, "cameras")
+        objects = L.root_attrs_json(f.attrs, "objects")
+        if camera_key is not None and camera_key not in cameras:
+            raise DatasetError(f"{path}: no camera {camera_key!r} (cameras: {', '.join(cameras)})")
+        keys = cameras if camera_key is None else [camera_key]
+        scenes, warnings, n_img, n_inst = {}, [], 0, 0
+        for key in keys:
+            scene_dir = out_dir / split / f"{cameras.index(key) + 1:06d}"
+            g = f["cameras"][key]
+            if np.any(np.asarray(g.attrs["distortion"]) != 0):
+                warnings.append(f"camera {key}: the images are distorted ({_text(g.attrs['distortion_model'])} "
+                                f"{np.asarray(g.attrs['distortion']).round(6).tolist()}); BOP assumes a pinhole camera")
+            ni, nk, cam_json = _export_camera(f, key, scene_dir, image_format, depth_scale, objects)
+            _json_dump(out_dir / ("camera.json" if len(keys) == 1 else f"camera_{key}.json"), cam_json)
+            scenes[key], n_img, n_inst = scene_dir, n_img + ni, n_inst + nk
+        _json_dump(out_dir / "ambfpp_export.json",
+                   {"source": str(Path(path).resolve()), "session_hash": _text(f.attrs["session_hash"]),
+                    "split": split, "scenes": {k: int(p.name) for k, p in scenes.items()}, "objects": objects,
+                    "units": {"cam_t_m2c": "mm", "depth": f"PNG value × {depth_scale} = mm"},
+                    "notes": "px_count_valid = px_count_all (rendered depth); no mask/ (full silhouettes) folder",
+                    "warnings": warnings})
+    return BopExport(out_dir, scenes, n_img, n_inst, warnings)
