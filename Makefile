@@ -46,6 +46,7 @@ bench: setup
 	$(PY) bench/registration.py
 	$(PY) bench/calibration.py
 	$(PY) bench/dataset.py
+	$(PY) bench/render.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .hypothesis

@@ -162,6 +162,13 @@ def _video_board_poses(args):
     print(f"wrote {args.output}")
 
 
+def _render(args):
+    from .render import render_to_folder
+    summary = render_to_folder(args.session, args.out, backend=args.backend, camera_key=args.camera,
+                               overlays=args.overlays)
+    print("\n".join(summary.lines()))
+
+
 def _package(args):
     from .dataset.writer import package_session
     res = package_session(args.session, args.output, compression=args.compression, shard_frames=args.shard_frames,
@@ -368,6 +375,15 @@ def build_parser():
     bp.add_argument("--fps", type=float, default=30.0, help="frame rate for a folder (time = index / fps)")
     bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
     bp.set_defaults(func=_video_board_poses)
+
+    rn = sub.add_parser("render", help="masks, depth and 6-DoF labels aligned to a session's frames")
+    rn.add_argument("session", help="session.yaml (or its folder)")
+    rn.add_argument("--out", required=True, help="output folder (per camera: mask/, depth/, labels.json)")
+    rn.add_argument("--backend", choices=["pyrender", "raycast"], default="pyrender",
+                    help="pyrender on OSMesa (default) or open3d raycasting (no GL)")
+    rn.add_argument("--camera", help="camera key (default: all)")
+    rn.add_argument("--overlays", type=int, default=0, help="write N overlay PNGs (mask contours on the frame)")
+    rn.set_defaults(func=_render)
 
     pk = sub.add_parser("package", help="render labels for a session and write one HDF5 training set")
     pk.add_argument("session", help="session.yaml (or its folder)")

@@ -32,3 +32,12 @@ def test_package_info_verify_export(tmp_path, capsys):
         f["cameras/left/mask"][1, 10, 10] = 9
     assert main(["dataset", "verify", str(out)]) == 2
     assert "mask" in capsys.readouterr().out
+
+
+def test_render_cli(tmp_path, capsys):
+    session, _ = make_toy_session(tmp_path / "s", n_frames=2)
+    assert main(["render", str(session), "--out", str(tmp_path / "labels"), "--backend", "raycast",
+                 "--overlays", "1"]) == 0
+    assert "rendered 2 frames" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "labels" / "left" / "labels.json").read_text())
+    assert len(list((tmp_path / "labels" / "left" / "mask").glob("*.png"))) == 2 and doc

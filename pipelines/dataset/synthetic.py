@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..render.labels import KEYPOINT_DEPTH_TOLERANCE_M
+
 #: radius (m) of the sphere standing for the k-th object (k = 0, 1, ...)
 SPHERE_RADIUS_M = (0.012, 0.03, 0.02, 0.025)
-KEYPOINT_DEPTH_TOLERANCE_M = 2e-3
 
 
 def _bbox(m):
