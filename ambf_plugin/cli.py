@@ -7,7 +7,8 @@ def _plugin(args):
     if args.plugin_command == "camera-adf":
         from .camera_adf import camera_adf_files
         print(camera_adf_files(args.camera, args.output, name=args.name, near=args.near, far=args.far,
-                               parent=args.parent))
+                               parent=args.parent, pose=args.pose, rectified=args.rectified,
+                               publish_depth=args.publish_depth))
         return
     if not args.config:
         raise SystemExit("ambfpp plugin: give --config scene.yaml (or a subcommand: camera-adf)")
@@ -18,7 +19,7 @@ def _plugin(args):
 def _replay(args):
     from .replay import replay_files
     replay_files(args.tum, topics=args.topic, rate=args.rate, loop=args.loop, frame_id=args.frame_id,
-                 hide=args.hide, start_delay=args.start_delay)
+                 hide=args.hide, start_delay=args.start_delay, wait_subscribers=args.wait_subscribers)
 
 
 def register(sub):
@@ -33,6 +34,11 @@ def register(sub):
     adf.add_argument("--parent", default=None, help="AMBF parent body of the camera (optional)")
     adf.add_argument("--near", type=float, default=0.01, help="near clipping plane, m (default 0.01)")
     adf.add_argument("--far", type=float, default=10.0, help="far clipping plane, m (default 10)")
+    adf.add_argument("--pose", help="transform YAML: the camera's (OpenCV) pose in the parent, T_parent_camera "
+                     "(e.g. the hand-eye result; default identity)")
+    adf.add_argument("--rectified", action="store_true",
+                     help="the rectified camera of a stereo pair (intrinsics from P, no distortion)")
+    adf.add_argument("--publish-depth", action="store_true", help="also publish depth images")
     adf.add_argument("-o", "--output", help="ADF YAML to write (default: print only)")
     p.set_defaults(func=_plugin)
 
@@ -45,4 +51,6 @@ def register(sub):
     r.add_argument("--hide", nargs=2, type=float, action="append", metavar=("START_S", "END_S"),
                    help="publish stamp-0 (hidden) poses between these times from the start (repeatable)")
     r.add_argument("--start-delay", type=float, default=0.5, help="seconds to wait for subscribers (default 0.5)")
+    r.add_argument("--wait-subscribers", type=int, default=0, metavar="N",
+                   help="first wait until every topic has N subscribers (default 0: do not wait)")
     r.set_defaults(func=_replay)
