@@ -47,6 +47,7 @@ bench: setup
 	$(PY) bench/calibration.py
 	$(PY) bench/dataset.py
 	$(PY) bench/render.py
+	$(PY) bench/plugin_latency.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .hypothesis

@@ -1,0 +1,217 @@
+"""ambf_plugin.replay: the schedule (pure numpy) and the rospy replay against a real rosmaster,
+checked by a recorder node in its own process (raw messages, decoded here)."""
+
+import base64
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ambf_plugin.replay import replay_files, replay_schedule
+from pipelines.errors import PluginError
+from pipelines.geometry import quat_to_matrix
+from pipelines.io import PoseTrajectory, write_tum
+from ros_support import Master
+from conftest import random_transform
+
+#: a recorder node: subscribes (rospy.AnyMsg) to comma-separated topics and writes one JSON line per
+#: message (topic, receive time, raw bytes in base64), the first ``count`` of each topic; exits once
+#: every topic has ``count`` messages, or after ``timeout`` s
+RECORDER = r"""
+import base64, json, sys, threading, time
+import rospy
+topics, count, out, timeout = sys.argv[1].split(","), int(sys.argv[2]), sys.argv[3], float(sys.argv[4])
+rospy.init_node("recorder", anonymous=True)
+lock, done, n = threading.Lock(), threading.Event(), dict.fromkeys(topics, 0)
+f = open(out, "w")
+def cb(msg, topic):
+    with lock:
+        if n[topic] < count:
+            f.write(json.dumps({"topic": topic, "t": time.time(), "raw": base64.b64encode(msg._buff).decode()}) + "\n")
+        n[topic] += 1
+        if min(n.values()) >= count:
+            done.set()
+subs = [rospy.Subscriber(t, rospy.AnyMsg, cb, t, tcp_nodelay=True) for t in topics]
+print("ready", flush=True)
+done.wait(timeout)
+with lock:
+    f.close()
+print("received", n, flush=True)
+"""
+
+
+def start_recorder(env, topics, count, out_path, timeout=60.0):
+    """Start the recorder node (``count`` messages per topic); returns the Popen once it has subscribed."""
+    proc = subprocess.Popen([sys.executable, "-c", RECORDER, ",".join(topics), str(count), str(out_path), str(timeout)],
+                            env=env, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+def read_recording(path, msg_class):
+    """(topic, message) pairs of a recorder file, decoded with ``msg_class`` (one message class, or a
+    mapping topic → class)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines()]
+    cls = msg_class if isinstance(msg_class, dict) else {r["topic"]: msg_class for r in rows}
+    return [(r["topic"], cls[r["topic"]]().deserialize(base64.b64decode(r["raw"]))) for r in rows]
+
+
+def pose_matrix(pose):
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix([pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w])
+    T[:3, 3] = pose.position.x, pose.position.y, pose.position.z
+    return T
+
+
+@pytest.fixture
+def master(tmp_path):
+    m = Master(tmp_path / "ros_home").start()
+    yield m
+    m.stop()
+
+
+def _trajectory(rng, n, t0, dt):
+    return PoseTrajectory(t0 + dt * np.arange(n), np.array([random_transform(rng) for _ in range(n)]))
+
+
+# --------------------------------------------------------------------------- schedule (no ROS)
+def test_schedule_merges_files_in_time_order(rng):
+    a = _trajectory(rng, 5, 100.00, 0.010)
+    b = _trajectory(rng, 4, 100.005, 0.010)
+    s = replay_schedule([a, b])
+    assert len(s) == 9
+    assert np.all(np.diff(s.offset_s) >= 0)
+    assert list(s.stream) == [0, 1, 0, 1, 0, 1, 0, 1, 0]
+    np.testing.assert_allclose(s.offset_s[:3], [0.0, 0.005, 0.010], atol=1e-9)
+    np.testing.assert_array_equal(s.T[s.stream == 1], b.T)
+    assert s.loop_gap_s == pytest.approx(0.010)
+    assert not s.hidden.any()
+
+
+def test_schedule_equal_stamps_keep_file_order(rng):
+    a, b = _trajectory(rng, 3, 5.0, 0.1), _trajectory(rng, 3, 5.0, 0.1)
+    assert list(replay_schedule([a, b]).stream) == [0, 1, 0, 1, 0, 1]
+
+
+def test_schedule_hidden_lines_keep_their_place_and_hide_intervals(rng):
+    a = _trajectory(rng, 8, 10.0, 0.1)
+    a.times[[0, 3, 4, 7]] = 0.0       # hidden at the start, two in the middle, one at the end
+    s = replay_schedule([a], hide=[(0.25, 0.45)])
+    # hidden lines are interpolated by position between their visible neighbours (t = 10.1 .. 10.6)
+    np.testing.assert_allclose(s.offset_s, np.arange(8) * 0.1 - 0.1, atol=1e-9)
+    # stamp-0 lines 0, 3, 4, 7; the interval adds the sample at 0.4 s (line 5)
+    assert list(s.hidden) == [True, False, False, True, True, True, False, True]
+    s2 = replay_schedule([a], hide=[(0.05, 0.15)])
+    assert list(np.flatnonzero(s2.hidden)) == [0, 2, 3, 4, 7]
+
+
+@pytest.mark.parametrize("times, hide, match", [
+    ([1.0, 0.9, 1.1], None, "must not decrease"),
+    ([0.0, 0.0, 0.0], None, "no visible sample"),
+    ([1.0, 1.1, 1.2], [(0.5, 0.2)], "start < end"),
+    ([1.0, 1.1, 1.2], [(0.1, 0.2, 0.3)], "pairs"),
+])
+def test_schedule_rejects(times, hide, match):
+    traj = PoseTrajectory(np.array(times), np.tile(np.eye(4), (3, 1, 1)))
+    with pytest.raises(PluginError, match=match):
+        replay_schedule([traj], hide=hide)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(topics=["/a", "/b"]), "one topic per TUM file"),
+    (dict(topics=["/a"], rate=0.0), "positive speed factor"),
+    (dict(topics=["/a"], start_delay=-1.0), "start_delay"),
+])
+def test_replay_argument_errors(tmp_path, kwargs, match):
+    write_tum(tmp_path / "a.tum", [1.0, 2.0], np.tile(np.eye(4), (2, 1, 1)))
+    with pytest.raises(PluginError, match=match):
+        replay_files([tmp_path / "a.tum"], **kwargs)
+
+
+def test_replay_without_master_says_so(tmp_path, monkeypatch):
+    from ros_support import free_port
+    write_tum(tmp_path / "a.tum", [1.0, 2.0], np.tile(np.eye(4), (2, 1, 1)))
+    monkeypatch.setenv("ROS_MASTER_URI", f"http://127.0.0.1:{free_port()}")
+    with pytest.raises(PluginError, match="no ROS master"):
+        replay_files([tmp_path / "a.tum"], ["/a"])
+
+
+# --------------------------------------------------------------------------- over ROS
+def _write_with_hidden_lines(path, times, T, hidden_rows):
+    """A TUM file whose ``hidden_rows`` are the bridge's all-zero lines."""
+    write_tum(path, times, T)
+    lines = path.read_text().splitlines()
+    header = [ln for ln in lines if ln.startswith("#")]
+    body = [ln for ln in lines if not ln.startswith("#")]
+    for r in hidden_rows:
+        body[r] = "0 0 0 0 0 0 0 0"
+    path.write_text("\n".join(header + body) + "\n")
+
+
+def test_replay_two_files_poses_rate_and_hidden(tmp_path, rng, master):
+    from geometry_msgs.msg import PoseStamped
+    n, dt, rate = 120, 0.01, 2.0
+    Ta = np.array([random_transform(rng) for _ in range(n)])
+    Tb = np.array([random_transform(rng) for _ in range(n)])
+    ta, tb = 500.0 + dt * np.arange(n), 500.004 + dt * np.arange(n)
+    _write_with_hidden_lines(tmp_path / "drill.tum", ta, Ta, hidden_rows=[10, 11])
+    write_tum(tmp_path / "pointer.tum", tb, Tb)
+    topics = ["/atracsys/Drill/measured_cp", "/atracsys/Pointer/measured_cp"]
+    hide = (0.295, 0.495)    # samples 30..49 of both: drill at t - 500 = 0.30 .. 0.49, pointer at 0.304 .. 0.494
+    rec = start_recorder(master.env, topics, n, tmp_path / "rec.jsonl")
+    code = ("import sys; from ambf_plugin.replay import replay_files; "
+            f"replay_files(sys.argv[1:3], {topics!r}, rate={rate}, frame_id='tracker', hide=[{hide!r}], "
+            "start_delay=0.0, wait_subscribers=1)")
+    res = subprocess.run([sys.executable, "-c", code, str(tmp_path / "drill.tum"), str(tmp_path / "pointer.tum")],
+                         env=master.env, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert f"published {2 * n} poses" in res.stdout
+    rec.wait(timeout=30)
+    msgs = read_recording(tmp_path / "rec.jsonl", PoseStamped)
+    for topic, T, t in ((topics[0], Ta, ta), (topics[1], Tb, tb)):
+        got = [m for tp, m in msgs if tp == topic]
+        assert len(got) == n
+        stamps = np.array([m.header.stamp.to_sec() for m in got])
+        expect_hidden = np.zeros(n, bool)
+        expect_hidden[30:50] = True
+        if topic == topics[0]:
+            expect_hidden[[10, 11]] = True
+        np.testing.assert_array_equal(stamps == 0.0, expect_hidden)
+        visible = ~expect_hidden
+        P = np.array([pose_matrix(m.pose) for m in got])
+        if topic == topics[0]:       # the file's zero lines come out as identity poses
+            np.testing.assert_allclose(P[[10, 11]], np.tile(np.eye(4), (2, 1, 1)), atol=1e-12)
+            visible[[10, 11]] = False
+            P[[10, 11]] = T[[10, 11]]
+        np.testing.assert_allclose(P, T, atol=1e-9)
+        assert all(m.header.frame_id == "tracker" for m in got)
+        # the publication stamps follow the recorded spacing, scaled by the rate
+        span = stamps[visible][-1] - stamps[visible][0]
+        recorded = (t[visible][-1] - t[visible][0]) / rate
+        assert span == pytest.approx(recorded, rel=0.10)
+
+
+def test_cli_replay_loops_until_interrupted(tmp_path, rng, master):
+    from geometry_msgs.msg import PoseStamped
+    n = 20
+    T = np.array([random_transform(rng) for _ in range(n)])
+    write_tum(tmp_path / "tool.tum", 1.0 + 0.005 * np.arange(n), T)
+    rec = start_recorder(master.env, ["/tool"], 2 * n + 5, tmp_path / "rec.jsonl")
+    ambfpp = Path(sys.executable).with_name("ambfpp")
+    proc = subprocess.Popen([str(ambfpp), "replay", str(tmp_path / "tool.tum"), "--topic", "/tool", "--loop",
+                             "--start-delay", "0", "--wait-subscribers", "1"],
+                            env=master.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        rec.wait(timeout=60)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "looping" in out and "full passes" in out
+    got = np.array([pose_matrix(m.pose) for _, m in read_recording(tmp_path / "rec.jsonl", PoseStamped)])
+    assert len(got) == 2 * n + 5
+    np.testing.assert_allclose(got, T[np.arange(2 * n + 5) % n], atol=1e-9)
