@@ -104,12 +104,62 @@ def _file_hash(h, p):
     h.update(p.read_bytes())
 
 
+def _read_object(path, root, name, od, ids, h):
+    """One ``objects.<name>`` entry (ids: the ids taken so far; h: the session hash to extend)."""
+    where = f"objects.{name}"
+    if not isinstance(od, dict):
+        raise FileFormatError(path, None, f"{where}: expected a mapping with mesh, units, id")
+    _unknown(path, od, OBJECT_KEYS, where)
+    mesh = _path(path, root, f"{where}.mesh", od.get("mesh"))
+    units = od.get("units", "m")
+    if units not in UNIT_SCALE:
+        raise FileFormatError(path, None, f"{where}.units: expected one of {sorted(UNIT_SCALE)}, got {units!r}")
+    oid = od.get("id")
+    if not isinstance(oid, int) or isinstance(oid, bool) or not 1 <= oid <= 65535 or oid in ids:
+        raise FileFormatError(path, None, f"{where}.id: expected a unique integer 1…65535, got {oid!r}")
+    kps = {}
+    for kname, v in (od.get("keypoints") or {}).items():
+        a = np.asarray(v, dtype=np.float64) if isinstance(v, (list, tuple)) else np.array([])
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise FileFormatError(path, None, f"{where}.keypoints.{kname}: expected [x, y, z] in metres")
+        kps[str(kname)] = a
+    _file_hash(h, mesh)
+    return SessionObject(name, mesh, UNIT_SCALE[units], oid, kps)
+
+
+def _read_camera(path, root, key, cd, pose_doc, objects, h):
+    """One ``cameras.<key>`` entry with its ``poses.<key>`` mapping (h: the session hash to extend)."""
+    from .sync.streams import poses_at_frames
+    from .video.sources import read_frames_csv
+    where = f"cameras.{key}"
+    if not isinstance(cd, dict):
+        raise FileFormatError(path, None, f"{where}: expected a mapping with camera, frames")
+    _unknown(path, cd, CAMERA_KEYS, where)
+    cam_file = _path(path, root, f"{where}.camera", cd.get("camera"))
+    frames_file = _path(path, root, f"{where}.frames", cd.get("frames"))
+    model = read_camera_yaml(cam_file)
+    files, times = read_frames_csv(frames_file)
+    _file_hash(h, cam_file)
+    _file_hash(h, frames_file)
+    if not isinstance(pose_doc, dict):
+        raise FileFormatError(path, None, f"poses.{key}: expected a mapping object → TUM file")
+    _unknown(path, pose_doc, set(objects), f"poses.{key}")
+    poses = {}
+    for name in objects:
+        if name in pose_doc:
+            tum = _path(path, root, f"poses.{key}.{name}", pose_doc[name])
+            _file_hash(h, tum)
+            traj = read_tum(tum)
+            poses[name] = poses_at_frames(times, traj.times, traj.T, TIME_TOLERANCE_S)
+        else:
+            poses[name] = np.full((len(times), 4, 4), np.nan)
+    return SessionCamera(key, model, files, times, bool(cd.get("rectified", False)), poses)
+
+
 def read_session(path):
     """Read and check ``session.yaml`` (format in the module docstring); returns a :class:`Session`.
     Frame images are not opened here; the hash covers the YAML, calibrations, meshes, frame
     lists and poses (not the images)."""
-    from .sync.streams import poses_at_frames
-    from .video.sources import read_frames_csv
     path = Path(path)
     if path.is_dir():
         path = path / "session.yaml"
@@ -122,53 +172,12 @@ def read_session(path):
     h = hashlib.sha256(path.read_bytes())
     objects, ids = {}, set()
     for name, od in doc["objects"].items():
-        where = f"objects.{name}"
-        if not isinstance(od, dict):
-            raise FileFormatError(path, None, f"{where}: expected a mapping with mesh, units, id")
-        _unknown(path, od, OBJECT_KEYS, where)
-        mesh = _path(path, root, f"{where}.mesh", od.get("mesh"))
-        units = od.get("units", "m")
-        if units not in UNIT_SCALE:
-            raise FileFormatError(path, None, f"{where}.units: expected one of {sorted(UNIT_SCALE)}, got {units!r}")
-        oid = od.get("id")
-        if not isinstance(oid, int) or isinstance(oid, bool) or not 1 <= oid <= 65535 or oid in ids:
-            raise FileFormatError(path, None, f"{where}.id: expected a unique integer 1…65535, got {oid!r}")
-        ids.add(oid)
-        kps = {}
-        for kname, v in (od.get("keypoints") or {}).items():
-            a = np.asarray(v, dtype=np.float64) if isinstance(v, (list, tuple)) else np.array([])
-            if a.shape != (3,) or not np.all(np.isfinite(a)):
-                raise FileFormatError(path, None, f"{where}.keypoints.{kname}: expected [x, y, z] in metres")
-            kps[str(kname)] = a
-        _file_hash(h, mesh)
-        objects[str(name)] = SessionObject(str(name), mesh, UNIT_SCALE[units], oid, kps)
+        obj = _read_object(path, root, str(name), od, ids, h)
+        ids.add(obj.id)
+        objects[obj.name] = obj
     objects = dict(sorted(objects.items(), key=lambda kv: kv[1].id))
-    cameras = {}
-    for key, cd in doc["cameras"].items():
-        where = f"cameras.{key}"
-        if not isinstance(cd, dict):
-            raise FileFormatError(path, None, f"{where}: expected a mapping with camera, frames")
-        _unknown(path, cd, CAMERA_KEYS, where)
-        cam_file = _path(path, root, f"{where}.camera", cd.get("camera"))
-        frames_file = _path(path, root, f"{where}.frames", cd.get("frames"))
-        model = read_camera_yaml(cam_file)
-        files, times = read_frames_csv(frames_file)
-        _file_hash(h, cam_file)
-        _file_hash(h, frames_file)
-        pose_doc = doc["poses"].get(key)
-        if not isinstance(pose_doc, dict):
-            raise FileFormatError(path, None, f"poses.{key}: expected a mapping object → TUM file")
-        _unknown(path, pose_doc, set(objects), f"poses.{key}")
-        poses = {}
-        for name in objects:
-            if name in pose_doc:
-                tum = _path(path, root, f"poses.{key}.{name}", pose_doc[name])
-                _file_hash(h, tum)
-                traj = read_tum(tum)
-                poses[name] = poses_at_frames(times, traj.times, traj.T, TIME_TOLERANCE_S)
-            else:
-                poses[name] = np.full((len(times), 4, 4), np.nan)
-        cameras[str(key)] = SessionCamera(str(key), model, files, times, bool(cd.get("rectified", False)), poses)
+    cameras = {str(key): _read_camera(path, root, str(key), cd, doc["poses"].get(key), objects, h)
+               for key, cd in doc["cameras"].items()}
     _unknown(path, doc["poses"], set(cameras), "poses")
     stereo = None
     if doc.get("stereo"):

@@ -22,15 +22,17 @@ def shared_data():
 
 
 def random_rotation(rng):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    from pipelines.geometry import quat_to_matrix
-    return quat_to_matrix(q)
+    """A uniformly random rotation matrix (scipy only: independent of the code under test)."""
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_quat(rng.normal(size=4)).as_matrix()
 
 
 def random_transform(rng, scale=0.5):
-    from pipelines.geometry import make_transform
-    return make_transform(random_rotation(rng), rng.uniform(-scale, scale, 3))
+    """A random rigid 4×4 transform, translation uniform in ±scale metres (numpy + scipy only)."""
+    T = np.eye(4)
+    T[:3, :3] = random_rotation(rng)
+    T[:3, 3] = rng.uniform(-scale, scale, 3)
+    return T
 
 
 @pytest.fixture

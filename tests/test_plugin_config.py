@@ -14,12 +14,7 @@ from ambf_plugin.config import ConfigError, load_scene, read_transform_spec, tf_
 from pipelines.errors import AmbfppError, GeometryError
 from pipelines.io import TransformRecord, read_transform_yaml, write_transform_yaml
 
-
-def rand_T(rng, t_scale=0.5):
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(rng.normal(size=4)).as_matrix()
-    T[:3, 3] = rng.uniform(-t_scale, t_scale, 3)
-    return T
+from conftest import random_transform
 
 
 def rand_affine(rng):
@@ -37,7 +32,7 @@ def angle(Ra, Rb):
 @given(st.integers(0, 2**31 - 1), st.floats(0.1, 100.0))
 def test_world_pose_is_the_scaled_matrix_product(seed, scale):
     rng = np.random.default_rng(seed)
-    W, P, T, Q = (rand_T(rng) for _ in range(4))
+    W, P, T, Q = (random_transform(rng) for _ in range(4))
     out = world_pose(make_chain(W, scale, P, Q), T)
     ref = W @ P @ T @ Q
     np.testing.assert_allclose(out[:3, 3], scale * ref[:3, 3], atol=1e-12 * scale)
@@ -60,7 +55,7 @@ def test_scale_applies_to_translations_only():
 @given(st.integers(0, 2**31 - 1))
 def test_affine_pre_maps_the_origin_affinely_and_the_rotation_by_its_polar_factor(seed):
     rng = np.random.default_rng(seed)
-    W, T, Q, A = rand_T(rng), rand_T(rng), rand_T(rng, 0.05), rand_affine(rng)
+    W, T, Q, A = random_transform(rng), random_transform(rng), random_transform(rng, 0.05), rand_affine(rng)
     out = world_pose(make_chain(W, 2.0, A, Q), T)
     TQ = T @ Q
     p_exp = 2.0 * (W @ A @ np.r_[TQ[:3, 3], 1.0])[:3]
@@ -73,8 +68,8 @@ def test_affine_pre_maps_the_origin_affinely_and_the_rotation_by_its_polar_facto
 @given(st.integers(0, 2**31 - 1), st.booleans())
 def test_command_pose_fast_path_equals_world_pose(seed, affine):
     rng = np.random.default_rng(seed)
-    W, T, Q = rand_T(rng), rand_T(rng), rand_T(rng, 0.1)
-    P = rand_affine(rng) if affine else rand_T(rng)
+    W, T, Q = random_transform(rng), random_transform(rng), random_transform(rng, 0.1)
+    P = rand_affine(rng) if affine else random_transform(rng)
     chain = make_chain(W, 7.5, P, Q)
     ref = world_pose(chain, T)
     p, q = command_pose(chain, T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat())
@@ -85,7 +80,7 @@ def test_command_pose_fast_path_equals_world_pose(seed, affine):
 
 def test_a_rigid_matrix_given_as_pre_is_the_plain_product():
     rng = np.random.default_rng(4)
-    W, P, T = rand_T(rng), rand_T(rng), rand_T(rng)
+    W, P, T = random_transform(rng), random_transform(rng), random_transform(rng)
     assert make_chain(W, 1.0, P).pre_is_rigid
     np.testing.assert_allclose(world_pose(make_chain(W, 1.0, P), T), W @ P @ T, atol=1e-12)
 
@@ -154,8 +149,8 @@ def test_check_input_normalises_within_tolerance_and_honours_the_tolerance():
 def files(tmp_path):
     """Transform files written as the toolkit writes its results, plus the truth."""
     rng = np.random.default_rng(99)
-    truth = {"W": rand_T(rng), "tip": np.eye(4), "X": rand_T(rng, 0.1), "A": rand_affine(rng),
-             "phantom": rand_T(rng)}
+    truth = {"W": random_transform(rng), "tip": np.eye(4), "X": random_transform(rng, 0.1), "A": rand_affine(rng),
+             "phantom": random_transform(rng)}
     truth["tip"][:3, 3] = [0.0, 0.0, 0.17]
     cov = np.diag([1e-8] * 3 + [1e-6] * 3)
     write_transform_yaml(tmp_path / "world.yaml", TransformRecord(truth["W"], "world", "tracker", covariance=cov))
@@ -218,7 +213,7 @@ def test_full_scene_parses_every_key(files, monkeypatch, tmp_path_factory):
     assert o["drill"].sources["T_post"].endswith("tip.yaml")
 
     rng = np.random.default_rng(1)
-    T = rand_T(rng)
+    T = random_transform(rng)
     W, S = truth["W"], 10.0
 
     def scaled(M):

@@ -17,6 +17,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipelines.io import TransformRecord, write_transform_yaml
+from conftest import random_transform
 from ros_support import Master, free_port, ros_env
 
 pytest.importorskip("rospy")
@@ -203,13 +204,6 @@ def stop_process(proc):
 
 
 # --------------------------------------------------------------------------- independent maths
-def rand_T(rng, t_scale=0.3):
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(rng.normal(size=4)).as_matrix()
-    T[:3, 3] = rng.uniform(-t_scale, t_scale, 3)
-    return T
-
-
 def T_from_pq(pq):
     T = np.eye(4)
     T[:3, :3] = Rotation.from_quat(pq[3:7]).as_matrix()
@@ -255,8 +249,8 @@ def scene(tmp_path_factory):
     """Write a scene with every kind of link; returns (path, dict of the ground-truth matrices)."""
     d = tmp_path_factory.mktemp("scene")
     rng = np.random.default_rng(20240605)
-    gt = {"W": rand_T(rng, 0.5), "drill_pre": rand_T(rng, 0.1), "tip": np.eye(4), "X": rand_T(rng, 0.08),
-          "phantom": rand_T(rng, 0.6), "probe_post": rand_T(rng, 0.05)}
+    gt = {"W": random_transform(rng, 0.5), "drill_pre": random_transform(rng, 0.1), "tip": np.eye(4), "X": random_transform(rng, 0.08),
+          "phantom": random_transform(rng, 0.6), "probe_post": random_transform(rng, 0.05)}
     gt["tip"][:3, 3] = [0.01, -0.02, 0.16]
     A = np.eye(4)
     A[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.4]).as_matrix() @ np.array([[1.02, 0.03, 0], [0, 0.97, 0.02],
@@ -362,7 +356,7 @@ def test_commands_match_the_numpy_chain(rig):
     ]
     for name, topic, expect in cases:
         for _ in range(2):
-            T_in = rand_T(rng, 0.4)
+            T_in = random_transform(rng, 0.4)
             rows = send_and_wait(peer, topic, CMD[name], [[stamp_now()] + pq_from_T(T_in)], expect(T_in))
             flag = rows[-1][9]
             assert flag == 1, f"{name}: cartesian_cmd_type / enable_position_controller is {flag}"
@@ -382,7 +376,7 @@ def _R4(R):
 def test_camera_looks_where_the_opencv_camera_looks(rig):
     """AMBF's camera looks along its −x axis with +z up: that must be the OpenCV camera's +z and −y."""
     peer, gt, _, _ = rig
-    T_in = rand_T(np.random.default_rng(11), 0.3)
+    T_in = random_transform(np.random.default_rng(11), 0.3)
     T_cv = gt["W"] @ T_in @ gt["X"]
     exp = expected_rigid(gt["W"], np.eye(4), T_in, gt["X"] @ _R4(R_CV_AMBF))
     row = send_and_wait(peer, MICRO, CMD["microscope"], [[stamp_now()] + pq_from_T(T_in)], exp)[-1]
@@ -397,11 +391,11 @@ def test_bad_inputs_never_reach_the_output(rig):
     rng = np.random.default_rng(3)
     before = latest_status(peer, after=time.time())["objects"]["drill"]     # counts every earlier input
     status_start = peer.count(STATUS)
-    good, later = rand_T(rng), rand_T(rng)
+    good, later = random_transform(rng, 0.3), random_transform(rng, 0.3)
     t0 = stamp_now()
     send_and_wait(peer, DRILL, CMD["drill"], [[t0] + pq_from_T(good)], expected_rigid(W, pre, good, tip))
     start = peer.count(CMD["drill"])
-    bad = [pq_from_T(rand_T(rng)) for _ in range(5)]
+    bad = [pq_from_T(random_transform(rng, 0.3)) for _ in range(5)]
     bad[1][0] = float("nan")
     bad[2][3:7] = list(np.asarray(bad[2][3:7]) * 1.5)          # |q| = 1.5
     items = [[0] + bad[0],                                     # hidden (stamp 0)
@@ -464,7 +458,7 @@ def test_status_reports_rates_latency_and_master(rig):
 
 def test_tf_carries_the_commanded_poses(rig):
     peer, gt, _, _ = rig
-    T_in = rand_T(np.random.default_rng(5))
+    T_in = random_transform(np.random.default_rng(5), 0.3)
     exp = expected_rigid(gt["W"], gt["drill_pre"], T_in, gt["tip"])
     start = peer.count("/tf")
     send_and_wait(peer, DRILL, CMD["drill"], [[stamp_now()] + pq_from_T(T_in)], exp)
@@ -509,7 +503,7 @@ def test_master_restart_reconnects_within_2_s(tmp_path):
         try:
             a = Peer(master.env, name="peer_a", pubs={DRILL: "PoseStamped"}, subs={CMD["drill"]: "RigidBodyCmd"})
             a.connected()
-            T1 = rand_T(np.random.default_rng(1))
+            T1 = random_transform(np.random.default_rng(1), 0.3)
             send_and_wait(a, DRILL, CMD["drill"], [[stamp_now()] + pq_from_T(T1)], T1)
             master.stop()
             n = a.count(CMD["drill"])
@@ -530,7 +524,7 @@ def test_master_restart_reconnects_within_2_s(tmp_path):
             b = Peer(master.env, name="peer_b", pubs={DRILL: "PoseStamped"},
                      subs={CMD["drill"]: "RigidBodyCmd", f"/{node_name}/status": "String"})
             b.connected()
-            T2 = rand_T(np.random.default_rng(2))
+            T2 = random_transform(np.random.default_rng(2), 0.3)
             send_and_wait(b, DRILL, CMD["drill"], [[stamp_now()] + pq_from_T(T2)], T2)
             t_flow = time.monotonic() - t_back
             b.wait(f"/{node_name}/status", 1)
