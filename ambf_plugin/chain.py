@@ -25,6 +25,7 @@ calibration side (OpenCV) gives camera frames with x right, y down, z forward. A
 chain ends in an OpenCV optical frame is commanded at ``T_world_cv · T_OPENCV_AMBFCAM``.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,9 +53,10 @@ class PoseChain:
     """A precomputed chain ``S(scale) · T_world_tracker · T_pre · T_in · T_post``.
 
     ``left`` (4, 4) = T_world_tracker · T_pre (affine in general), ``left_rotation`` (3, 3) =
-    R_world_tracker · polar(M_pre), ``T_post`` (4, 4) rigid, ``scale`` > 0, and ``pre_is_rigid``;
-    ``left_rot`` / ``post_rot`` are the same rotations as scipy ``Rotation`` objects for the
-    per-message fast path :func:`command_pose`. Build it with :func:`make_chain`.
+    R_world_tracker · polar(M_pre), ``T_post`` (4, 4) rigid, ``scale`` > 0, and ``pre_is_rigid``.
+    ``fast`` holds the same numbers as plain Python floats for the per-message path
+    :func:`command_pose`: (left quaternion xyzw, post quaternion xyzw, post translation,
+    scale · left 3×3 rows, scale · left translation). Build it with :func:`make_chain`.
     """
 
     left: np.ndarray
@@ -62,8 +64,7 @@ class PoseChain:
     T_post: np.ndarray
     scale: float
     pre_is_rigid: bool
-    left_rot: Rotation
-    post_rot: Rotation
+    fast: tuple
 
 
 def make_chain(T_world_tracker=None, scale=1.0, T_pre=None, T_post=None):
@@ -85,8 +86,11 @@ def make_chain(T_world_tracker=None, scale=1.0, T_pre=None, T_post=None):
     P, rigid = _check_pre(T_pre)
     R_pre = P[:3, :3] if rigid else geometry.nearest_rotation(P[:3, :3])
     left_rotation = geometry.check_rotation(W[:3, :3] @ R_pre)
-    return PoseChain(left=W @ P, left_rotation=left_rotation, T_post=Q, scale=s, pre_is_rigid=rigid,
-                     left_rot=Rotation.from_matrix(left_rotation), post_rot=Rotation.from_matrix(Q[:3, :3]))
+    left = W @ P
+    fast = (tuple(Rotation.from_matrix(left_rotation).as_quat().tolist()),
+            tuple(Rotation.from_matrix(Q[:3, :3]).as_quat().tolist()), tuple(Q[:3, 3].tolist()),
+            tuple(tuple(row) for row in (s * left[:3, :3]).tolist()), tuple((s * left[:3, 3]).tolist()))
+    return PoseChain(left=left, left_rotation=left_rotation, T_post=Q, scale=s, pre_is_rigid=rigid, fast=fast)
 
 
 def _check_pre(T_pre):
@@ -123,31 +127,55 @@ def world_pose(chain, T_in):
     return out
 
 
+def _qmul(a, b):
+    """Hamilton product a ⊗ b of two xyzw quaternions given as 4-tuples of floats."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _qrotate(q, v):
+    """Vector v (3-tuple) rotated by the unit xyzw quaternion q: v + 2w(u×v) + 2u×(u×v)."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    cx, cy, cz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * cx + y * cz - z * cy, vy + w * cy + z * cx - x * cz, vz + w * cz + x * cy - y * cx)
+
+
 def command_pose(chain, position, quaternion_xyzw):
     """:func:`world_pose` for one input given as position + unit quaternion, as position +
-    quaternion: the node's per-message path (about 90 µs here, against about 500 µs for the 4×4
-    route through the checked ``pipelines.geometry`` conversions).
+    quaternion, in plain Python floats: the node's per-message path (about 5 µs here, against
+    about 45 µs through scipy ``Rotation`` and 500 µs through the checked 4×4 conversions of
+    ``pipelines.geometry``; under the GIL every µs of the callback is shared by all tools).
 
     position (3,) m; quaternion_xyzw (4,) unit (as :func:`check_input` returns it). Returns
-    (position (3,) in AMBF units, quaternion xyzw (4,) with w >= 0), equal to
+    (position 3-tuple in AMBF units, quaternion xyzw 4-tuple with w >= 0), equal to
     ``geometry.transform_to_pose(world_pose(chain, T_in))``.
     """
-    r_in = Rotation.from_quat(quaternion_xyzw)
-    p = r_in.apply(chain.T_post[:3, 3]) + position
-    p_world = chain.scale * (chain.left[:3, :3] @ p + chain.left[:3, 3])
-    return p_world, (chain.left_rot * r_in * chain.post_rot).as_quat(canonical=True)
+    q_left, q_post, t_post, L, l = chain.fast
+    q_in = tuple(quaternion_xyzw)
+    rx, ry, rz = _qrotate(q_in, t_post)
+    px, py, pz = rx + position[0], ry + position[1], rz + position[2]
+    p_world = tuple(m[0] * px + m[1] * py + m[2] * pz + c for m, c in zip(L, l))
+    q = _qmul(_qmul(q_left, q_in), q_post)
+    if q[3] < 0 or (q[3] == 0 and next((c for c in q if c != 0), 0) < 0):
+        q = (-q[0], -q[1], -q[2], -q[3])
+    return p_world, q
 
 
 @dataclass(frozen=True)
 class InputCheck:
     """Verdict on one incoming pose: ``reason`` None (accepted) or one of REJECT_REASONS, a
-    human ``detail``, and when accepted the ``position`` (3,) and normalised
+    human ``detail``, and when accepted the ``position`` 3-tuple and normalised
     ``quaternion_xyzw`` (4,); ``T`` is the same as a 4×4 transform."""
 
     reason: object
     detail: str = ""
-    position: np.ndarray = None
-    quaternion_xyzw: np.ndarray = None
+    position: tuple = None
+    quaternion_xyzw: tuple = None
 
     @property
     def accepted(self):
@@ -165,20 +193,21 @@ def check_input(position, quaternion_xyzw, stamp=None, last_stamp=None, tol=geom
     comparisons are exact; None for an unstamped ``geometry_msgs/Pose``); last_stamp: stamp of the
     last accepted pose, same unit (None if none).
     Checked in order: ``hidden`` (stamp exactly 0: the Atracsys bridge's "tool not visible"),
-    ``nan`` (any NaN/inf in position or quaternion), ``non_unit`` (| ‖q‖ − 1 | > tol,
+    ``nan`` (any NaN/inf in position or quaternion), ``non_unit`` (| ‖q‖ − 1 | > tol, as
     ``geometry.check_quaternion``; within tol q is normalised), ``out_of_order`` (stamp <=
     last_stamp). Returns an :class:`InputCheck`.
     """
     if stamp is not None and stamp == 0:
         return InputCheck("hidden", "header.stamp is 0 (tool not visible)")
-    p = np.asarray(position, dtype=np.float64)
-    q = np.asarray(quaternion_xyzw, dtype=np.float64)
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+    p = tuple(float(v) for v in position)
+    q = tuple(float(v) for v in quaternion_xyzw)
+    if len(p) != 3 or len(q) != 4:
+        raise GeometryError(f"check_input: expected position (3,) and quaternion (4,), got {len(p)} and {len(q)}")
+    if not all(map(math.isfinite, p + q)):
         return InputCheck("nan", "position or orientation holds NaN/inf")
-    try:
-        q = geometry.check_quaternion(q, tol=tol)
-    except GeometryError as e:
-        return InputCheck("non_unit", str(e))
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if abs(n - 1.0) > tol:
+        return InputCheck("non_unit", f"quaternion_xyzw: not a unit quaternion (norm {n:.6g}, tolerance {tol:g})")
     if stamp is not None and last_stamp is not None and stamp <= last_stamp:
         return InputCheck("out_of_order", f"stamp {stamp * 1e-9:.9f} s <= last accepted {last_stamp * 1e-9:.9f} s")
-    return InputCheck(None, "", p, q)
+    return InputCheck(None, "", p, (q[0] / n, q[1] / n, q[2] / n, q[3] / n))

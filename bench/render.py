@@ -5,7 +5,7 @@ full labels) against a plain full-frame pyrender render of the same scene, in th
 Scene: a drill (cylinder + cone) sweeping across a phantom (rounded box), pinhole camera
 1920×1080, OSMesa. The distance is set so that the objects cover about 5 % and 20 % of the
 frame. Prints a Markdown table: coverage, faces, ms/frame (median over the frames; the
-methods are timed in turn on each frame, so that load from other processes hits them alike) of
+methods take turns in blocks of all frames, so that load from other processes hits them alike) of
 
 - baseline: ``OffscreenRenderer(1920, 1080).render(scene, SEG)`` of both objects each frame (the
   same renderer and scene reused, node poses set per frame), mask decoded from the colours and
@@ -91,13 +91,18 @@ class Baseline:
 
 
 def median_ms(fns, frames, repeat):
-    """Median ms per frame of each function, timed in turn on every frame."""
+    """Median ms per frame of each function. The functions take turns in blocks of all frames
+    (``repeat`` rounds, order A B … then … B A), so that background load hits them alike while
+    each renders its frames back to back, as in real use: switching OSMesa contexts on every
+    frame would add a cost that neither pays in a real run."""
     for fn in fns:
         fn(frames[0])                                         # warm-up (context, uploads)
     times = [[] for _ in fns]
-    for _ in range(repeat):
-        for P in frames:
-            for fn, ts in zip(fns, times):
+    for r in range(repeat):
+        order = list(zip(fns, times))
+        for fn, ts in (order if r % 2 == 0 else order[::-1]):
+            fn(frames[0])                                     # this context current again
+            for P in frames:
                 t = time.perf_counter()
                 fn(P)
                 ts.append(time.perf_counter() - t)

@@ -297,6 +297,33 @@ def test_pyrender_backend_keeps_one_program_and_one_buffer(drill_phantom):
         assert len(cache._program_cache) == 1 and r.backend.n_resizes <= 2
 
 
+def test_back_face_culling_leaves_depth_unchanged():
+    """Closed meshes are drawn with back faces culled (an inward-wound one flipped first), open
+    ones without: each gives the depth of the same mesh drawn with back faces."""
+    import open3d as o3d
+    from pipelines.render.backends import PyrenderBackend
+    sphere = vf(o3d.geometry.TriangleMesh.create_sphere(radius=30.0, resolution=20))
+    inward = (sphere[0], sphere[1][:, ::-1])
+    open_cup = (sphere[0], sphere[1][: len(sphere[1]) // 2])
+    be = PyrenderBackend([sphere, inward, open_cup])
+    assert be.cull == [True, True, False]
+    cam = (K_PIN[0, 0], K_PIN[1, 1], K_PIN[0, 2], K_PIN[1, 2])
+    rect = (0, 0, *SIZE)
+    for T in (g.make_transform(g.so3_exp([0.3, -0.2, 0.1]), [0.01, -0.005, 0.2]),
+              g.make_transform(g.so3_exp([2.0, 0.5, 0.0]), [-0.02, 0.01, 0.15])):
+        depths = []
+        for k in range(3):
+            culled = be.render(cam, rect, k, T, 0.005, 0.5)
+            be.cull[k], keep = False, be.cull[k]
+            depths.append((culled, be.render(cam, rect, k, T, 0.005, 0.5)))
+            be.cull[k] = keep
+        for culled, full in depths:
+            assert np.count_nonzero(full) > 500
+            np.testing.assert_array_equal(culled, full)
+        np.testing.assert_array_equal(depths[0][0], depths[1][0])
+    be.close()
+
+
 def test_absent_object_has_no_labels(pair_renderer):
     T_ph = g.make_transform(np.eye(3), [0, 0, 0.4])
     lab = pair_renderer.render(pinhole_plan(), np.stack([np.full((4, 4), np.nan), T_ph]))

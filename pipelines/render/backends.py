@@ -39,10 +39,11 @@ def linear_depth(d, near, far):
     projection with planes ``near``, ``far``: z = 2 n f / (f + n − (2 d − 1)(f − n)); d = 1
     (nothing drawn) gives 0."""
     n, f = float(near), float(far)
-    z = d * np.float32(-2.0 * (f - n))
-    z += np.float32(2.0 * f)
-    np.divide(np.float32(2.0 * n * f), z, out=z)
-    z[d >= 1.0] = 0.0
+    z = np.multiply(d, np.float32(-(f - n)))          # the same as n f / (f − d (f − n))
+    z += np.float32(f)
+    np.reciprocal(z, out=z)
+    z *= np.float32(n * f)
+    np.putmask(z, d >= 1.0, 0.0)
     return z
 
 
@@ -82,8 +83,12 @@ class PyrenderBackend:
     down −z with y up); object poses stay in OpenCV camera coordinates. The intrinsics given to
     pyrender are ``(fx, fy, cx − x0 + 0.5, cy − y0 + 0.5)`` for a crop at (x0, y0): OpenGL counts
     pixels from their corner, OpenCV from their centre (measured in ../shared/STACK.md).
-    Each render is a depth-only pass with only object k's mesh visible. Back faces are drawn
-    too (meshes with flipped winding still render). One OffscreenRenderer (one context, the
+    Each render is a depth-only pass with only object k's mesh visible. Meshes are uploaded
+    with shared (merged) vertices, so each vertex is transformed once, not once per face.
+    A closed mesh with consistent winding (inward winding is flipped) is drawn with back-face
+    culling, which leaves its depth unchanged and halves the triangles to rasterise, except
+    when the camera is within its bounding sphere (it might be inside); other meshes are drawn
+    with back faces too, so flipped or open meshes still render. One OffscreenRenderer (one context, the
     meshes uploaded once) serves all frames: on OSMesa each crop is drawn into the bottom-left
     corner of one buffer that only grows (sizes rounded up to GL_SIZE_STEP), with viewport and
     scissor set to the crop; other platforms (EGL; not tested here, and STACK.md measured its
@@ -100,12 +105,21 @@ class PyrenderBackend:
                               "install the 'render' extra or use backend='raycast'") from None
         self._pyrender = pyrender
         self.scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0])
-        self.nodes = []
+        self.nodes, self.cull, self.spheres = [], [], []
         for V, F in meshes:
             tm = trimesh.Trimesh(np.asarray(V, np.float64), np.asarray(F, np.int64), process=False)
-            self.nodes.append(self.scene.add(pyrender.Mesh.from_trimesh(tm, smooth=False), pose=np.eye(4)))
+            tm.merge_vertices()
+            closed = bool(len(tm.faces)) and tm.is_watertight and tm.is_winding_consistent
+            if closed and tm.volume < 0:
+                tm.invert()
+            self.cull.append(closed)
+            centre = tm.bounds.mean(axis=0)
+            self.spheres.append((centre, float(np.linalg.norm(tm.vertices - centre, axis=1).max(initial=0.0))))
+            # smooth: one vertex per merged vertex (indexed draw); a depth pass reads no normals
+            self.nodes.append(self.scene.add(pyrender.Mesh.from_trimesh(tm, smooth=True), pose=np.eye(4)))
         self.camera = pyrender.IntrinsicsCamera(1.0, 1.0, 0.0, 0.0, znear=0.01, zfar=10.0)
         self.scene.add(self.camera, pose=np.diag([1.0, -1.0, -1.0, 1.0]))
+        self.flags_cull = pyrender.RenderFlags.DEPTH_ONLY
         self.flags = pyrender.RenderFlags.DEPTH_ONLY | pyrender.RenderFlags.SKIP_CULL_FACES
         self._renderer = None
         self._capacity = (0, 0)
@@ -144,11 +158,14 @@ class PyrenderBackend:
         for j, node in enumerate(self.nodes):
             node.mesh.is_visible = j == k
         self.scene.set_pose(self.nodes[k], T)
+        centre, radius = self.spheres[k]
+        flags = self.flags_cull if self.cull[k] and np.linalg.norm(T[:3, :3] @ centre + T[:3, 3]) > radius \
+            else self.flags
         if not self._osmesa:                      # EGL & co.: pyrender's own path (resizes its FBO)
             r.viewport_width, r.viewport_height = w, h
-            return r.render(self.scene, self.flags)
+            return r.render(self.scene, flags)
         # OSMesa: draw into the bottom-left w×h of the fixed buffer (viewport and scissor, so
-        # that the clear, too, touches only those pixels), read that depth once and linearise
+        # that the clear, too, touches only those pixels; colour writes masked off), read that depth once and linearise
         # it in whole-array numpy. Re-binding OSMesa to a new size per crop instead leaks about
         # 0.45 MB per render, and pyrender's own resize re-creates the context.
         from OpenGL import GL
@@ -157,9 +174,11 @@ class PyrenderBackend:
         inner.viewport_width, inner.viewport_height = w, h
         GL.glEnable(GL.GL_SCISSOR_TEST)
         GL.glScissor(0, 0, w, h)
+        GL.glColorMask(False, False, False, False)     # depth only: no colour writes, no colour clear
         try:
-            inner.render(self.scene, self.flags)
+            inner.render(self.scene, flags)
         finally:
+            GL.glColorMask(True, True, True, True)
             GL.glDisable(GL.GL_SCISSOR_TEST)
         GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, 0)
         GL.glReadBuffer(GL.GL_FRONT)

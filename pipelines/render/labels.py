@@ -369,8 +369,8 @@ class LabelRenderer:
             hit = d > 0
             if any(_overlaps(rects[k], rects[j]) for j in drawn[:i]):
                 closer = hit & ((cd == 0) | (d < cd))
-                cd[closer] = d[closer]
-                cl[closer] = self.ids[k]
+                np.copyto(cd, d, where=closer)
+                np.copyto(cl, self.ids[k], where=closer)
             else:                                # nothing drawn here yet (the canvas is zero)
                 cd[...] = d
                 np.multiply(hit, self.ids[k], out=cl)
