@@ -1,7 +1,7 @@
 # AMBF++ — everything the project needs is installed from here.
 #   make setup   Debian packages (if missing) + .venv + pip install -e '.[dev]'  (idempotent)
 #   make test    the test suite
-#   make demo    the sample evaluation, report under out/demo/
+#   make demo    the whole chain on the sample rig session, report under out/demo/
 #   make bench   benchmarks; they print figures, nothing is asserted
 SHELL := /bin/bash
 VENV := .venv
@@ -50,4 +50,4 @@ bench: setup
 	$(PY) bench/plugin_latency.py
 
 clean:
-	rm -rf $(VENV) out .pytest_cache .hypothesis
+	rm -rf $(VENV) out .pytest_cache .hypothesis datasets/.cache

@@ -231,3 +231,54 @@ def read_poses(path, topic):
         poses.append(T)
     return PoseSequence(times=np.array(times, dtype=np.float64), T=np.array(poses).reshape(-1, 4, 4),
                         frame_id=frame_id, n_hidden=n_hidden, n_messages=n, invalid=invalid)
+
+
+def tool_name(topic):
+    """File stem for a pose topic: ``/atracsys/Drill/measured_cp`` → ``Drill`` (the Atracsys
+    bridge's layout), any other topic → its names joined by ``_`` (``/a/b`` → ``a_b``)."""
+    parts = [p for p in topic.split("/") if p]
+    if len(parts) == 3 and parts[0] == "atracsys" and parts[2] == "measured_cp":
+        return parts[1]
+    return "_".join(parts) or "topic"
+
+
+@dataclass
+class PoseExport:
+    """What :func:`export_poses` wrote: per topic (path, :class:`PoseSequence`)."""
+
+    files: dict
+
+    def summary(self):
+        return "\n".join(f"{topic}: {len(seq)} poses, {seq.n_hidden} hidden, {len(seq.invalid)} invalid → {path}"
+                         for topic, (path, seq) in self.files.items())
+
+
+def export_poses(path, out_dir, topics=None):
+    """Write every ``geometry_msgs/PoseStamped`` topic of a bag (or ``topics``) as a TUM file.
+
+    path: ROS 1 bag; out_dir: folder (created); topics: list of topic names (default: all pose
+    topics). Each topic goes to ``out_dir/<tool_name(topic)>.tum``: header stamps (s, the
+    tracker's clock), metres, T_frame_id_tool; hidden (stamp 0) and invalid messages are left out
+    and counted in the file's comment. Returns :class:`PoseExport`. Raises FileFormatError when
+    the bag holds no pose topic, or a named topic is missing or not PoseStamped.
+    """
+    from .io import write_tum
+    info = bag_topics(path)
+    if topics is None:
+        topics = sorted(t for t, i in info.items() if i.msgtype in POSE_TYPES)
+        if not topics:
+            raise FileFormatError(path, None, "no geometry_msgs/PoseStamped topic in the bag "
+                                  f"(topics: {', '.join(sorted(info)) or 'none'})")
+    names = {}
+    for t in topics:
+        n = tool_name(t)
+        if n in names:
+            raise FileFormatError(path, None, f"topics {names[n]} and {t} would both be written to {n}.tum")
+        names[n] = t
+    out, files = Path(out_dir), {}
+    for n, t in names.items():
+        seq = read_poses(path, t)
+        note = (f"{t} from {Path(path).name}: frame {seq.frame_id or '?'}, {len(seq)} visible of "
+                f"{seq.n_messages} messages ({seq.n_hidden} hidden, {len(seq.invalid)} invalid left out)")
+        files[t] = (write_tum(out / f"{n}.tum", seq.times, seq.T, comment=note), seq)
+    return PoseExport(files)

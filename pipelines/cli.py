@@ -48,6 +48,23 @@ def _register_phantom(args):
     print(f"wrote {args.output}")
 
 
+def _register_digitize(args):
+    from .registration.digitize import digitize_files
+    res = digitize_files(args.pointer, args.tip, args.output, reference_tum=args.reference, max_dt=args.max_dt_ms * 1e-3)
+    print(res.summary())
+    print(f"wrote {args.output}")
+
+
+def _bag_export(args):
+    from .bag import export_poses
+    print(export_poses(args.bag, args.out, topics=args.topic).summary())
+
+
+def _session_build(args):
+    from .session_build import build_session
+    print(build_session(args.spec, args.out).summary())
+
+
 def _calibrate_pivot(args):
     from .calibration.pivot import pivot_calibration, read_pivot_poses
     from .io import write_transform_yaml
@@ -125,10 +142,12 @@ def _video_deinterlace(args):
 
 def _sync_estimate(args):
     from .sync import sync_estimate
-    est = sync_estimate(args.tracker, args.video, max_offset_s=args.max_offset_s, plot_path=args.plot)
+    est = sync_estimate(args.tracker, args.video, max_offset_s=args.max_offset_s, plot_path=args.plot,
+                        out_path=args.output)
     print(est.summary())
-    if args.plot:
-        print(f"wrote {args.plot}")
+    for path in (args.plot, args.output):
+        if path:
+            print(f"wrote {path}")
 
 
 def _sync_pair(args):
@@ -196,8 +215,8 @@ def _dataset_export_bop(args):
 
 
 def _demo(args):
-    from .demo import run_demo
-    print(run_demo(args.out))
+    from .demo import main_text, run_demo
+    print(main_text(run_demo(args.out, session_dir=args.session, echo=lambda m: print(m, flush=True))))
 
 
 def _group(sub, name, help):
@@ -251,6 +270,14 @@ def build_parser():
     ph.add_argument("--tip-radius-mm", type=float, default=0.0, help="ball-tip radius of the pointer (default 0)")
     ph.add_argument("-o", "--output", required=True, help="transform YAML T_tracker_phantom to write")
     ph.set_defaults(func=_register_phantom)
+
+    dg = rsub.add_parser("digitize", help="pointer tip positions (tracker or reference-marker frame) as a points CSV")
+    dg.add_argument("pointer", help="TUM file of T_tracker_pointer (stamp-0 lines = hidden)")
+    dg.add_argument("--tip", required=True, help="pivot result YAML (calibrate pivot): the tip in the pointer frame")
+    dg.add_argument("--reference", help="TUM of the object's reference marker: points in its frame (default: tracker)")
+    dg.add_argument("--max-dt-ms", type=float, default=2.0, help="pointer/reference stamp pairing window (default 2 ms)")
+    dg.add_argument("-o", "--output", required=True, help="points CSV (x,y,z, metres) to write")
+    dg.set_defaults(func=_register_digitize)
 
     csub = _group(sub, "calibrate", "pivot, hand-eye and camera calibration")
     piv = csub.add_parser("pivot", help="tool tip from poses pivoting about a fixed point")
@@ -345,6 +372,7 @@ def build_parser():
     se.add_argument("video", help="TUM file of the video-derived poses (target pose per frame, by PnP)")
     se.add_argument("--max-offset-s", type=float, default=0.5, help="lag window ± (default 0.5 s)")
     se.add_argument("--plot", help="PNG of the correlation and the aligned speeds")
+    se.add_argument("-o", "--output", help="YAML with offset_s (and its 1σ, peak correlation) to write")
     se.set_defaults(func=_sync_estimate)
     sp = ssub.add_parser("pair", help="the tracker pose (slerp) at every frame time + offset")
     sp.add_argument("tracker", help="TUM file of the tracker's poses (stamp-0 lines = hidden)")
@@ -375,6 +403,19 @@ def build_parser():
     bp.add_argument("--fps", type=float, default=30.0, help="frame rate for a folder (time = index / fps)")
     bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
     bp.set_defaults(func=_video_board_poses)
+
+    bsub = _group(sub, "bag", "ROS 1 bag tools")
+    be = bsub.add_parser("export", help="PoseStamped topics of a bag as TUM files (one per tool)")
+    be.add_argument("bag", help="ROS 1 bag")
+    be.add_argument("--topic", action="append", help="a pose topic to export (repeatable; default: all)")
+    be.add_argument("--out", required=True, help="folder for <Tool>.tum")
+    be.set_defaults(func=_bag_export)
+
+    ssn = _group(sub, "session", "build a labelled session from recordings and calibrations")
+    sb = ssn.add_parser("build", help="session.yaml + T_cam_obj per frame from tracker TUMs, hand-eye and registrations")
+    sb.add_argument("spec", help="session spec YAML (see pipelines/session_build.py)")
+    sb.add_argument("--out", required=True, help="session folder to write")
+    sb.set_defaults(func=_session_build)
 
     rn = sub.add_parser("render", help="masks, depth and 6-DoF labels aligned to a session's frames")
     rn.add_argument("session", help="session.yaml (or its folder)")
@@ -414,8 +455,9 @@ def build_parser():
 
     _add_extensions(sub)
 
-    demo = sub.add_parser("demo", help="run the sample evaluation and write a report")
-    demo.add_argument("--out", default="out/demo", help="report folder (default: out/demo)")
+    demo = sub.add_parser("demo", help="the whole chain on the sample rig session, with a report against ground truth")
+    demo.add_argument("--out", default="out/demo", help="report folder, replaced (default: out/demo)")
+    demo.add_argument("--session", help="a sample session folder (default: the cached one, made on first use)")
     demo.set_defaults(func=_demo)
     return p
 

@@ -1,24 +1,382 @@
-"""``ambfpp demo``: the sample haptic → tracker evaluation, with its error against ground truth."""
+"""``ambfpp demo``: the whole chain on the synthetic rig session, judged against its ground truth.
 
+The sample session (``datasets/make_sample_session.py``: a tracker, a stereo microscope with a
+marker, a drill, a phantom and a pointer, recorded as ROS 1 bags; generated on first use and
+cached) is processed with the public command line only, one ``ambfpp`` call per step:
+
+ 1. ``bag export``            tracker topics → TUM, per sequence
+ 2. ``video deinterlace``     calibration (detect only), hand-eye and drilling videos
+ 3. ``calibrate stereo``      intrinsics, distortion, T_left_right (from the calibration bag)
+ 4. ``video board-poses``     the fixed board in the moving left camera (hand-eye sequence)
+ 5. ``sync estimate``         tracker–video clock offset from the angular speeds
+ 6. ``sync pair``             microscope marker pose at every hand-eye frame
+ 7. ``calibrate hand-eye``    X = T_microscopemarker_left
+ 8. ``calibrate pivot``       pointer tip and drill tip
+ 9. ``register digitize``     pointer tip points on the phantom, in its marker's frame
+10. ``register phantom``      T_phantommarker_phantom (ICP, multi-start)
+11. ``session build``         T_cam_obj per drilling frame for both cameras
+12. ``render``                masks, depth, keypoints + overlays on the real frames
+13. ``package`` / ``dataset verify``   the HDF5 training set
+14. end-to-end: the drill's packaged labels against the true poses, masks against masks rendered
+    from the true poses, and the chain sensitivity that says which link limits the result.
+
+Each stage's result is compared with the ground truth and with its own predicted uncertainty;
+``report.md`` and ``report.html`` (with the plots and overlays) go to the output folder, and a
+summary table is printed. Reference figures: the reference tracked-microscope system reports
+0.6 mm tool translation error and about 1 mm / 1° pose error; our targets are median ≤ 0.3 mm,
+≤ 0.3° and mask IoU ≥ 0.97.
+"""
+
+import contextlib
+import html
+import importlib.util
+import io
+import json
+import os
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-from .io import atomic_write, read_point_pairs, read_transform_yaml, write_transform_yaml
-from .registration import evaluate_groups, register_points
-from .report import write_group_report
+from .errors import AmbfppError
 
-SAMPLE_DIR = Path(__file__).resolve().parents[1] / "datasets" / "haptic_tracker"
+REPO = Path(__file__).resolve().parents[1]
+GENERATOR = REPO / "datasets" / "make_sample_session.py"
+SAMPLE_DIR = REPO / "datasets" / "haptic_tracker"
+LEFT_TOPIC = "/microscope/left/image_raw/compressed"
+RIGHT_TOPIC = "/microscope/right/image_raw/compressed"
+TARGETS = {"translation_median_mm": 0.3, "rotation_median_deg": 0.3, "iou_median": 0.97}
+REFERENCE = {"tool_translation_mm": 0.6, "pose_mm": 1.0, "pose_deg": 1.0}
 
 
-def run_demo(out_dir, sample_dir=SAMPLE_DIR):
-    """Evaluate affine and rigid haptic → tracker registration on the sample set.
+@dataclass
+class Stage:
+    """One step of the demo: its commands, a table of figures (rows of quantity, ours, error vs
+    truth, predicted 1σ, reference figure), images (paths relative to the report) and notes."""
+
+    title: str
+    commands: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
+    images: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def load_generator():
+    """The sample-session generator module (datasets/make_sample_session.py)."""
+    spec = importlib.util.spec_from_file_location("ambfpp_sample_session", GENERATOR)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+class _Runner:
+    """Runs ``ambfpp`` commands in-process, logs their output, times the stages."""
+
+    def __init__(self, out, echo):
+        self.out, self.echo = out, echo
+        self.stages = []
+        self.log = out / "commands.log"
+        self.log.write_text("")
+
+    def cli(self, stage, *argv):
+        from .cli import main
+        argv = [os.fspath(a) if isinstance(a, Path) else str(a) for a in argv]
+        shown = "ambfpp " + " ".join(os.path.relpath(a, self.out) if os.path.isabs(a) else a for a in argv)
+        stage.commands.append(shown)
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+            rc = main(argv)
+        text = buf.getvalue()
+        with self.log.open("a") as f:
+            f.write(f"$ {shown}\n{text}\n")
+        if rc:
+            raise AmbfppError(f"demo stage '{stage.title}' failed: {shown}\n{text.strip()}")
+        return text
+
+    @contextlib.contextmanager
+    def stage(self, title):
+        st = Stage(title)
+        n = len(self.stages) + 1
+        self.echo(f"[{n:2d}] {title} …")
+        t0 = time.perf_counter()
+        yield st
+        st.seconds = time.perf_counter() - t0
+        self.stages.append(st)
+        self.echo(f"     done in {st.seconds:.1f} s")
+
+
+def _rot_deg(Ra, Rb):
+    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _sigmas(cov):
+    """(σ translation mm, σ rotation °) of a 6×6 covariance: √trace of each block."""
+    if cov is None:
+        return float("nan"), float("nan")
+    cov = np.asarray(cov)
+    return float(np.sqrt(np.trace(cov[:3, :3])) * 1e3), float(np.degrees(np.sqrt(np.trace(cov[3:, 3:]))))
+
+
+def _transform_rows(label, T_est, T_true, cov=None, ref=("—", "—")):
+    s_t, s_r = _sigmas(cov)
+    return [(f"{label} translation", f"{np.linalg.norm(T_est[:3, 3]) * 1e3:.3f} mm (‖t‖)",
+             f"{np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1e3:.3f} mm", f"{s_t:.3f} mm", ref[0]),
+            (f"{label} rotation", "", f"{_rot_deg(T_est[:3, :3], T_true[:3, :3]):.4f}°", f"{s_r:.4f}°", ref[1])]
+
+
+def _fmt(v, spec):
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, spec)
+
+
+# --------------------------------------------------------------------------- the stages
+def _stage_export(run, ses, work):
+    with run.stage("export the tracker streams (bag export)") as st:
+        for seq in ("pivot_pointer", "pivot_drill", "digitization", "handeye", "drilling"):
+            run.cli(st, "bag", "export", ses / f"{seq}.bag", "--out", work / "tracker" / seq)
+        n = sum(1 for _ in (work / "tracker").rglob("*.tum"))
+        st.rows.append(("TUM files written", str(n), "", "", ""))
+        st.notes.append("Hidden samples (header stamp 0, the Atracsys bridge's 'not visible') are left out and "
+                        "counted in each file's header comment.")
+
+
+def _stage_stereo(run, ses, work, gt):
+    from .io import read_camera_yaml, read_transform_yaml
+    with run.stage("stereo calibration (calibrate stereo)") as st:
+        out = work / "calib"
+        text = run.cli(st, "video", "deinterlace", ses / "calibration.bag", "--topic", LEFT_TOPIC, "--detect-only",
+                       "--out", work / "video" / "calibration_left")
+        st.notes.append("Calibration frames: " + text.strip().splitlines()[0]
+                        + " — the board stood still at each station, so the frames are used as recorded.")
+        run.cli(st, "calibrate", "stereo", ses / "calibration.bag", "--left-topic", LEFT_TOPIC,
+                "--right-topic", RIGHT_TOPIC, "--board", ses / "board.yaml", "--out", out)
+        for side in ("left", "right"):
+            m = read_camera_yaml(out / f"{side}.yaml")
+            K_true = np.array(gt["cameras"][side]["K"], float)
+            for name, (i, j) in (("fx", (0, 0)), ("fy", (1, 1)), ("cx", (0, 2)), ("cy", (1, 2))):
+                st.rows.append((f"{side} {name}", f"{m.K[i, j]:.2f} px", f"{m.K[i, j] - K_true[i, j]:+.3f} px", "", ""))
+        rec = read_transform_yaml(out / "T_left_right.yaml")
+        T_true = np.array(gt["T_left_right"], float)
+        st.rows.append(("stereo RMS reprojection", f"{rec.residuals['stereo_rms_px']:.3f} px", "", "",
+                        "0.45 px (OpenCV sample pairs, plain OpenCV)"))
+        st.rows.append(("baseline", f"{np.linalg.norm(rec.matrix[:3, 3]) * 1e3:.3f} mm",
+                        f"{(np.linalg.norm(rec.matrix[:3, 3]) - np.linalg.norm(T_true[:3, 3])) * 1e3:+.3f} mm", "", ""))
+        st.rows += _transform_rows("T_left_right", rec.matrix, T_true, rec.covariance)
+        if (out / "per_view_errors.png").exists():
+            st.images.append(os.path.relpath(out / "per_view_errors.png", run.out))
+
+
+def _stage_deinterlace(run, ses, work, seq, sides=("left",)):
+    with run.stage(f"deinterlace the {seq} video (video deinterlace)") as st:
+        for side in sides:
+            text = run.cli(st, "video", "deinterlace", ses / f"{seq}.bag", "--topic",
+                           LEFT_TOPIC if side == "left" else RIGHT_TOPIC, "--out", work / "video" / f"{seq}_{side}")
+            st.rows.append((f"{side} frames", text.strip().splitlines()[0], "", "", ""))
+    return {side: work / "video" / f"{seq}_{side}" / "frames.csv" for side in sides}
+
+
+def _stage_hand_eye(run, ses, work, gt, frames_csv):
+    from .io import read_transform_yaml
+    with run.stage("time alignment and hand-eye (board-poses, sync estimate/pair, calibrate hand-eye)") as st:
+        eye = work / "handeye" / "T_left_board.tum"
+        run.cli(st, "video", "board-poses", frames_csv, "--camera", work / "calib" / "left.yaml",
+                "--board", ses / "board.yaml", "-o", eye)
+        marker = work / "tracker" / "handeye" / "Microscope.tum"
+        run.cli(st, "sync", "estimate", marker, eye, "--plot", work / "handeye" / "offset.png",
+                "-o", work / "handeye" / "offset.yaml")
+        off = yaml.safe_load((work / "handeye" / "offset.yaml").read_text())
+        st.rows.append(("tracker–video offset", f"{off['offset_s'] * 1e3:+.2f} ms",
+                        f"{(off['offset_s'] - gt['offset_s']) * 1e3:+.3f} ms", f"{off['offset_std_s'] * 1e3:.3f} ms", ""))
+        st.images.append(os.path.relpath(work / "handeye" / "offset.png", run.out))
+        hand = work / "handeye" / "T_tracker_microscope_marker.tum"
+        run.cli(st, "sync", "pair", marker, frames_csv, "--offset-s", repr(off["offset_s"]), "-o", hand,
+                "--index", work / "handeye" / "paired.csv")
+        X = work / "calib" / "X_microscope_marker_left.yaml"
+        run.cli(st, "calibrate", "hand-eye", hand, eye, "-o", X, "--parent", "microscope_marker", "--child", "left")
+        rec = read_transform_yaml(X)
+        st.rows += _transform_rows("X = T_marker_left", rec.matrix, np.array(gt["X_microscope_marker_left"], float),
+                                   rec.covariance)
+    return off["offset_s"]
+
+
+def _stage_pivots(run, work, gt):
+    from .io import read_transform_yaml
+    with run.stage("pivot calibration of the pointer and the drill (calibrate pivot)") as st:
+        for tool, key in (("Pointer", "pointer_tip"), ("Drill", "drill_tip_marker")):
+            out = work / "calib" / f"{tool.lower()}_tip.yaml"
+            run.cli(st, "calibrate", "pivot", work / "tracker" / f"pivot_{tool.lower()}" / f"{tool}.tum",
+                    "--method", "ransac", "--threshold-mm", "1", "-o", out, "--tool-frame", f"{tool.lower()}_marker")
+            rec = read_transform_yaml(out)
+            tip_true = np.array(gt[key], float)
+            err = np.linalg.norm(rec.matrix[:3, 3] - tip_true) * 1e3
+            sig = np.sqrt(np.trace(rec.covariance[:3, :3])) * 1e3 if rec.covariance is not None else float("nan")
+            rms = rec.residuals.get("rms_m", rec.residuals.get("residual_rms_m"))
+            st.rows.append((f"{tool} tip", f"{np.linalg.norm(rec.matrix[:3, 3]) * 1e3:.2f} mm from the marker",
+                            f"{err:.3f} mm", f"{sig:.3f} mm",
+                            "1.09 mm RANSAC residual (scikit-surgery, real pointer data)" if tool == "Pointer" else ""))
+            if rms is not None:
+                st.notes.append(f"{tool}: residual {rms * 1e3:.3f} mm.")
+
+
+def _stage_phantom(run, ses, work, gt):
+    from .io import read_transform_yaml
+    from .registration.phantom import load_mesh
+    with run.stage("phantom registration (register digitize, register phantom)") as st:
+        pts = work / "registration" / "phantom_points.csv"
+        run.cli(st, "register", "digitize", work / "tracker" / "digitization" / "Pointer.tum",
+                "--tip", work / "calib" / "pointer_tip.yaml",
+                "--reference", work / "tracker" / "digitization" / "Phantom.tum", "-o", pts)
+        out = work / "registration" / "T_phantommarker_phantom.yaml"
+        run.cli(st, "register", "phantom", pts, ses / "meshes" / "phantom.stl", "--mesh-units", "mm", "-o", out)
+        rec = read_transform_yaml(out)
+        T_true = np.array(gt["T_phantommarker_phantom"], float)
+        st.rows += _transform_rows("T_phantommarker_phantom", rec.matrix, T_true, rec.covariance)
+        V = load_mesh(ses / "meshes" / "phantom.stl", scale=1e-3)[0]
+        d = (V @ rec.matrix[:3, :3].T + rec.matrix[:3, 3]) - (V @ T_true[:3, :3].T + T_true[:3, 3])
+        st.rows.append(("surface displacement over the mesh", "", f"{np.sqrt((d ** 2).sum(1).mean()) * 1e3:.3f} mm RMS",
+                        "", ""))
+    return out
+
+
+def _stage_session(run, ses, work, gt, offset, frames, reg):
+    with run.stage("drilling session: poses at every frame (session build)") as st:
+        kp = yaml.safe_load((ses / "cad" / "drill_keypoints.yaml").read_text())
+        spec = {
+            "name": "sample_drilling", "offset_s": float(offset),
+            "rig": {"marker": "tracker/drilling/Microscope.tum", "hand_eye": "calib/X_microscope_marker_left.yaml",
+                    "static": True},
+            "cameras": {"left": {"camera": "calib/left.yaml", "frames": os.path.relpath(frames["left"], work)},
+                        "right": {"camera": "calib/right.yaml", "frames": os.path.relpath(frames["right"], work),
+                                  "T_rig_camera": "calib/T_left_right.yaml"}},
+            "stereo": "calib/stereo.yaml",
+            "objects": {
+                "drill": {"mesh": os.path.relpath(ses / "meshes" / "drill.stl", work), "units": "mm", "id": 1,
+                          "keypoints": {k: [float(x) for x in v] for k, v in kp.items()},
+                          "marker": "tracker/drilling/Drill.tum",
+                          "marker_to_object": os.path.relpath(ses / "cad" / "drill_marker_to_mesh.yaml", work)},
+                "phantom": {"mesh": os.path.relpath(ses / "meshes" / "phantom.stl", work), "units": "mm", "id": 2,
+                            "marker": "tracker/drilling/Phantom.tum",
+                            "marker_to_object": os.path.relpath(reg, work)}}}
+        spec_path = work / "session_spec.yaml"
+        spec_path.write_text(yaml.safe_dump(spec, sort_keys=False))
+        text = run.cli(st, "session", "build", spec_path, "--out", work / "session")
+        for line in text.strip().splitlines()[1:]:
+            st.notes.append(line.strip())
+        st.notes.append("The microscope stood on its stand during drilling (`rig.static`): its marker pose is the "
+                        "mean of its samples, which divides the tracker's rotation noise — magnified by the working "
+                        "distance — by √N.")
+    return work / "session" / "session.yaml"
+
+
+def _stage_labels(run, work, session_yaml):
+    with run.stage("labels and training set (render, package, dataset verify)") as st:
+        run.cli(st, "render", session_yaml, "--out", work / "render", "--overlays", "4")
+        h5 = work / "train.h5"
+        text = run.cli(st, "package", session_yaml, "-o", h5, "--no-progress")
+        st.rows.append(("training set", text.strip().splitlines()[-1] if text.strip() else str(h5), "", "", ""))
+        text = run.cli(st, "dataset", "verify", h5)
+        st.rows.append(("dataset verify", text.strip().splitlines()[0], "", "", ""))
+        overlays = sorted((work / "render").rglob("overlay*.png")) or sorted((work / "render").rglob("*overlay*/*.png"))
+        st.images += [os.path.relpath(p, run.out) for p in overlays[:4]]
+    return h5
+
+
+def _truth_tum(path):
+    from .io import read_tum
+    tr = read_tum(path)
+    return tr.times, tr.T
+
+
+def _stage_end_to_end(run, ses, work, gt, h5, session_yaml):
+    from .analysis.end_to_end import evaluate_labels
+    with run.stage("end-to-end accuracy of the packaged labels") as st:
+        results = {}
+        for cam in ("left", "right"):
+            truth = {o: _truth_tum(ses / "ground_truth" / f"drilling_{cam}_{o}.tum") for o in ("drill", "phantom")}
+            results[cam] = evaluate_labels(h5, truth, session_yaml, camera=cam)
+        figs = {}
+        for cam, per in results.items():
+            for obj, acc in per.items():
+                s = acc.stats()
+                figs[(cam, obj)] = s
+                st.rows.append((f"{cam} {obj} translation", f"{acc.n_compared} frames",
+                                f"median {s['translation_median_mm']:.3f} / p95 {s['translation_p95_mm']:.3f} mm", "",
+                                f"{REFERENCE['tool_translation_mm']} mm (reference system)" if obj == "drill" else ""))
+                st.rows.append((f"{cam} {obj} rotation", "",
+                                f"median {s['rotation_median_deg']:.3f} / p95 {s['rotation_p95_deg']:.3f}°", "",
+                                f"~{REFERENCE['pose_deg']}° (reference system)" if obj == "drill" else ""))
+                if acc.keypoint:
+                    st.rows.append((f"{cam} {obj} {acc.keypoint}", "",
+                                    f"median {s['keypoint_median_mm']:.3f} / p95 {s['keypoint_p95_mm']:.3f} mm", "", ""))
+                st.rows.append((f"{cam} {obj} mask IoU", "", f"median {s['iou_median']:.4f} / p5 {s['iou_p5']:.4f}", "", ""))
+        fig = _error_figure(results, run.out / "end_to_end.png")
+        st.images.append(os.path.relpath(fig, run.out))
+    return figs
+
+
+def _error_figure(results, path):
+    from .report import save_figure
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    for cam, per in results.items():
+        acc = per["drill"]
+        axes[0].plot(acc.times - acc.times[0], acc.translation_mm, ".-", label=f"{cam}")
+        axes[1].plot(acc.times - acc.times[0], acc.rotation_deg, ".-", label=f"{cam}")
+        axes[2].plot(acc.times - acc.times[0], acc.iou, ".-", label=f"{cam}")
+    for ax, title, target in zip(axes, ("drill translation error (mm)", "drill rotation error (°)", "drill mask IoU"),
+                                 (TARGETS["translation_median_mm"], TARGETS["rotation_median_deg"], TARGETS["iou_median"])):
+        ax.axhline(target, color="k", ls="--", lw=0.8, label="target")
+        ax.set_title(title)
+        ax.set_xlabel("time in the drilling sequence (s)")
+        ax.legend()
+    return save_figure(fig, path)
+
+
+def _stage_chain(run, work, gt):
+    """First-order shares of the drill pose error per link (issue-3 chain analysis)."""
+    from .calibration.chain import ChainLink, analyze_chain
+    from .io import read_transform_yaml, read_tum
+    with run.stage("which link limits the drill pose (analyze chain)") as st:
+        noise = gt.get("tracker_noise", {})
+        s_t = float(noise.get("translation_sigma_m", 3e-5))
+        s_r = float(noise.get("rotation_sigma_rad", np.radians(0.015)))
+        tool_cov = np.diag([s_t ** 2] * 3 + [s_r ** 2] * 3)
+        mic = read_tum(work / "tracker" / "drilling" / "Microscope.tum")
+        drill = read_tum(work / "tracker" / "drilling" / "Drill.tum")
+        X = read_transform_yaml(work / "calib" / "X_microscope_marker_left.yaml")
+        links = [ChainLink(X.matrix, X.covariance if X.covariance is not None else np.zeros((6, 6)),
+                           name="hand-eye X (calibrate hand-eye)", inverse=True),
+                 ChainLink(mic.T[0], tool_cov / max(len(mic.T), 1), name="microscope marker (tracker, mean of the static samples)",
+                           inverse=True),
+                 ChainLink(drill.T[len(drill.T) // 2], tool_cov, name="drill marker (tracker, one sample)")]
+        a = analyze_chain(links, n_samples=0)
+        for c in a.contributions:
+            st.rows.append((c.name, f"{100 * c.share_translation:.0f} % of translation variance",
+                            f"{100 * c.share_rotation:.0f} % of rotation variance", "", ""))
+        worst = max(a.contributions, key=lambda c: c.share_translation)
+        st.notes.append(f"Largest share of the drill's translation variance: {worst.name}.")
+        return worst.name
+
+
+
+
+def haptic_tracker_evaluation(out_dir, sample_dir=SAMPLE_DIR):
+    """Evaluate affine and rigid haptic → tracker registration on the recorded sample set
+    (``datasets/haptic_tracker``; the issue-2 check, run as the demo's last stage).
 
     Writes ``out_dir/haptic_tracker/{affine,rigid}/`` reports (fit-on-all and leave-one-group-out),
     the fitted ``T_tracker_haptic_affine.yaml`` and ``summary.md``. Returns the summary text.
     The error against ground truth is the RMS over the sample's true points of
     ‖T_fit(p) − T_true(p)‖, which no noise enters.
     """
+    from .io import atomic_write, read_point_pairs, read_transform_yaml, write_transform_yaml
+    from .registration import evaluate_groups, register_points
+    from .report import write_group_report
     out = Path(out_dir) / "haptic_tracker"
     pairs = read_point_pairs(sample_dir / "pairs.csv")
     truth = read_transform_yaml(sample_dir / "ground_truth.yaml")
@@ -43,3 +401,142 @@ def run_demo(out_dir, sample_dir=SAMPLE_DIR):
         f"Reports: {out / 'affine' / 'stats.md'}, {out / 'rigid' / 'stats.md'}", ""])
     atomic_write(out / "summary.md", text)
     return text
+
+
+# --------------------------------------------------------------------------- report
+def _markdown(stages, summary_rows, ses, total_s):
+    lines = ["# AMBF++ demo: the whole chain on the sample rig session", "",
+             f"Session: `{ses}` (synthetic, seeded; ground truth beside it). Total time {total_s:.0f} s.", "",
+             "## Summary", "", *summary_rows, ""]
+    for i, st in enumerate(stages, 1):
+        lines += [f"## {i}. {st.title}", "", f"{st.seconds:.1f} s.", ""]
+        if st.commands:
+            lines += ["```", *st.commands, "```", ""]
+        if st.rows:
+            lines += ["| quantity | result | error vs ground truth | predicted 1σ | reference |",
+                      "|---|---|---|---|---|"]
+            lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in st.rows]
+            lines.append("")
+        lines += [f"- {n}" for n in st.notes]
+        if st.notes:
+            lines.append("")
+        lines += [f"![{Path(im).stem}]({im})" for im in st.images]
+        if st.images:
+            lines.append("")
+    return "\n".join(lines)
+
+
+def _html(stages, summary, ses, total_s):
+    esc = html.escape
+
+    def table(header, rows):
+        out = ["<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>"]
+        out += ["<tr>" + "".join(f"<td>{esc(str(c))}</td>" for c in r) + "</tr>" for r in rows]
+        return "\n".join(out + ["</table>"])
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>AMBF++ demo report</title>",
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:left}"
+             "th{background:#eee}pre{background:#f6f6f6;padding:.5em;overflow-x:auto}img{max-width:100%;"
+             "border:1px solid #ccc;margin:4px 0}.fail{color:#b00}.ok{color:#070}</style></head><body>",
+             "<h1>AMBF++ demo: the whole chain on the sample rig session</h1>",
+             f"<p>Session: <code>{esc(str(ses))}</code> (synthetic, seeded; ground truth beside it). "
+             f"Total time {total_s:.0f} s.</p>", "<h2>Summary</h2>", table(*summary)]
+    for i, st in enumerate(stages, 1):
+        parts.append(f"<h2>{i}. {esc(st.title)}</h2><p>{st.seconds:.1f} s.</p>")
+        if st.commands:
+            parts.append("<pre>" + esc("\n".join(st.commands)) + "</pre>")
+        if st.rows:
+            parts.append(table(("quantity", "result", "error vs ground truth", "predicted 1σ", "reference"), st.rows))
+        if st.notes:
+            parts.append("<ul>" + "".join(f"<li>{esc(n)}</li>" for n in st.notes) + "</ul>")
+        parts += [f"<img src='{esc(im)}' alt='{esc(Path(im).stem)}'>" for im in st.images]
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def _summary(figs, limiting):
+    header = ("camera / object", "translation median (mm)", "p95 (mm)", "rotation median (°)", "p95 (°)",
+              "tip median (mm)", "IoU median", "targets met")
+    rows = []
+    met_all = True
+    for (cam, obj), s in figs.items():
+        met = "—"
+        if obj == "drill":
+            ok = (s["translation_median_mm"] <= TARGETS["translation_median_mm"]
+                  and s["rotation_median_deg"] <= TARGETS["rotation_median_deg"] and s["iou_median"] >= TARGETS["iou_median"])
+            met_all &= ok
+            met = "yes" if ok else "NO"
+        rows.append((f"{cam} / {obj}", _fmt(s["translation_median_mm"], ".3f"), _fmt(s["translation_p95_mm"], ".3f"),
+                     _fmt(s["rotation_median_deg"], ".3f"), _fmt(s["rotation_p95_deg"], ".3f"),
+                     _fmt(s["keypoint_median_mm"], ".3f"), _fmt(s["iou_median"], ".4f"), met))
+    md = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in rows]
+    md += ["", f"Targets (drill): median ≤ {TARGETS['translation_median_mm']} mm and ≤ {TARGETS['rotation_median_deg']}°, "
+           f"mask IoU ≥ {TARGETS['iou_median']}; the reference system reports {REFERENCE['tool_translation_mm']} mm tool "
+           f"translation error and about {REFERENCE['pose_mm']} mm / {REFERENCE['pose_deg']}° pose error."]
+    if not met_all:
+        md.append(f"Not met: the link with the largest share of the drill's error is **{limiting}** (chain analysis).")
+    return md, (header, rows), met_all
+
+
+def run_demo(out_dir, session_dir=None, echo=print, quick=False):
+    """Run the whole chain on the sample session and write ``out_dir/report.md`` and
+    ``report.html`` (plots and overlays beside them; the intermediate files under
+    ``out_dir/work``; every command's output in ``commands.log``).
+
+    out_dir: output folder (replaced). session_dir: an existing sample session (default: the
+    cached one, generated on first use; ``quick`` generates the small test variant). echo:
+    progress printer. Returns a dict with ``summary`` (Markdown), ``figures`` {(camera, object):
+    stats}, ``targets_met`` and the report paths.
+    """
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    work = out / "work"
+    work.mkdir(parents=True)
+    run = _Runner(out, echo)
+    with run.stage("sample session (datasets/make_sample_session.py, cached)") as st:
+        gen = load_generator()
+        if session_dir is None:
+            session_dir = gen.ensure_sample_session(quick=quick) if quick else gen.ensure_sample_session()
+        ses = Path(session_dir).resolve()
+        st.rows.append(("session folder", str(ses), "", "", ""))
+    gt = yaml.safe_load((ses / "ground_truth.yaml").read_text())
+    _stage_export(run, ses, work)
+    _stage_stereo(run, ses, work, gt)
+    frames_he = _stage_deinterlace(run, ses, work, "handeye")
+    offset = _stage_hand_eye(run, ses, work, gt, frames_he["left"])
+    _stage_pivots(run, work, gt)
+    reg = _stage_phantom(run, ses, work, gt)
+    frames_dr = _stage_deinterlace(run, ses, work, "drilling", sides=("left", "right"))
+    session_yaml = _stage_session(run, ses, work, gt, offset, frames_dr, reg)
+    h5 = _stage_labels(run, work, session_yaml)
+    figs = _stage_end_to_end(run, ses, work, gt, h5, session_yaml)
+    limiting = _stage_chain(run, work, gt)
+    with run.stage("haptic → tracker registration (recorded sample, register evaluate)") as st:
+        text = haptic_tracker_evaluation(out)
+        st.rows += [tuple(c.strip() for c in line.strip("|").split("|"))[:5] for line in text.splitlines()
+                    if line.startswith("| affine") or line.startswith("| rigid")]
+        st.notes.append("Columns: method, groups, fit-all median, CV median, CV mean (mm); reference "
+                        "(Cashbaugh–Kitts affine): median 0.1417 mm. Full report: haptic_tracker/summary.md.")
+    total = time.perf_counter() - t0
+    md_summary, html_summary, met = _summary(figs, limiting)
+    from .io import atomic_write
+    report_md = atomic_write(out / "report.md", _markdown(run.stages, md_summary, ses, total))
+    report_html = atomic_write(out / "report.html", _html(run.stages, html_summary, ses, total))
+    atomic_write(out / "summary.json", json.dumps(
+        {"figures": {f"{c}/{o}": s for (c, o), s in figs.items()}, "targets": TARGETS, "targets_met": met,
+         "limiting_link": limiting, "seconds": total,
+         "stages": [{"title": s.title, "seconds": s.seconds} for s in run.stages]}, indent=2))
+    return {"summary": "\n".join(md_summary), "figures": figs, "targets_met": met, "report_md": report_md,
+            "report_html": report_html, "seconds": total, "work": work}
+
+
+def main_text(result):
+    """What ``ambfpp demo`` prints: the summary table and where the report is."""
+    return "\n".join([result["summary"], "", f"report: {result['report_md']} (and {result['report_html'].name}); "
+                      f"{result['seconds']:.0f} s"])
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(print(main_text(run_demo(sys.argv[1] if len(sys.argv) > 1 else "out/demo"))))

@@ -214,6 +214,20 @@ def read_points(path):
     return _read_length_table(path, POINT_COLUMNS)[0]
 
 
+def write_points(path, P, comment=None):
+    """Write points (N, 3) metres as a CSV with header ``x,y,z`` (``# units: m``), which
+    :func:`read_points` reads; ``comment`` goes in '#' lines first."""
+    P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
+    out = _io.StringIO()
+    for c in (comment or "").splitlines():
+        out.write(f"# {c}\n")
+    out.write("# units: m\n")
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(POINT_COLUMNS)
+    w.writerows([repr(float(v)) for v in row] for row in P)
+    return atomic_write(path, out.getvalue())
+
+
 def write_point_pairs(path, pairs):
     """Write :class:`PointPairs` as CSV in metres (with a ``group`` column if it has groups)."""
     out = _io.StringIO()

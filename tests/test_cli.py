@@ -85,10 +85,11 @@ def test_degenerate_points_and_missing_file(tmp_path):
     assert p.returncode == 2 and "No such file" in p.stderr
 
 
-def test_demo(tmp_path):
-    p = run("demo", "--out", tmp_path)
-    assert "| affine | 68 |" in p.stdout
-    assert (tmp_path / "haptic_tracker" / "summary.md").read_text() == p.stdout.rstrip("\n") + "\n"
+def test_haptic_tracker_evaluation(tmp_path):
+    from pipelines.demo import haptic_tracker_evaluation
+    text = haptic_tracker_evaluation(tmp_path)
+    assert "| affine | 68 |" in text
+    assert (tmp_path / "haptic_tracker" / "summary.md").read_text() == text
     assert (tmp_path / "haptic_tracker" / "affine" / "box.png").exists()
 
 

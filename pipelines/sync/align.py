@@ -280,14 +280,23 @@ def estimate_time_offset(times_a, T_a, times_b, T_b, max_offset_s=0.5, grid_hz=5
                           wa, wb, blocks, std, settings)
 
 
-def sync_estimate(tracker_path, video_path, max_offset_s=0.5, plot_path=None, **kwargs):
+def sync_estimate(tracker_path, video_path, max_offset_s=0.5, plot_path=None, out_path=None, **kwargs):
     """``ambfpp sync estimate``: read the tracker TUM (stamp-0 lines = hidden,
     :func:`read_tracker_tum`) and the video pose TUM (strict), run :func:`estimate_time_offset`
-    (``kwargs`` go to it) and write its plot to ``plot_path`` if given.
+    (``kwargs`` go to it), write its plot to ``plot_path`` and, if ``out_path`` is given, a YAML
+    with ``offset_s``, ``offset_std_s``, ``peak_correlation``, ``overlap_s`` and the inputs.
     Returns :class:`OffsetEstimate`."""
     tracker = read_tracker_tum(tracker_path)
     video = read_tum(video_path)
     est = estimate_time_offset(tracker.times, tracker.T, video.times, video.T, max_offset_s=max_offset_s, **kwargs)
     if plot_path is not None:
         est.plot(plot_path)
+    if out_path is not None:
+        import yaml
+        from ..io import atomic_write
+        doc = {"offset_s": float(est.offset_s), "offset_std_s": float(est.offset_std_s),
+               "peak_correlation": float(est.peak_correlation), "overlap_s": float(est.overlap_s),
+               "meaning": "the tracker pose for a frame stamped t is the one at t + offset_s",
+               "tracker": str(tracker_path), "video": str(video_path)}
+        atomic_write(out_path, yaml.safe_dump(doc, sort_keys=False))
     return est
