@@ -3,6 +3,7 @@
 #   make test    the test suite
 #   make demo    the whole chain on the sample rig session, report under out/demo/
 #   make bench   benchmarks; they print figures, nothing is asserted
+#   make test-desktop   Debian desktop packages (xvfb, x11vnc, novnc, chromium, ...) + the VNC browser test
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -48,6 +49,24 @@ bench: setup
 	$(PY) bench/dataset.py
 	$(PY) bench/render.py
 	$(PY) bench/plugin_latency.py
+
+# The VNC-in-a-browser test (tests/test_desktop.py): docker/entrypoint.sh --desktop-only on a
+# private display, noVNC opened in headless Chromium. It reuses the `apt` recipe above with this
+# package list (apt-get runs only for what is missing); the stamp skips even that check next time.
+DESKTOP_APT_PACKAGES := xvfb xauth x11vnc novnc websockify openbox python3-tk chromium fonts-dejavu-core
+DESKTOP_STAMP := $(VENV)/.desktop-stamp
+
+.PHONY: desktop-deps test-desktop
+
+desktop-deps: setup $(DESKTOP_STAMP)
+
+$(DESKTOP_STAMP): $(STAMP) Makefile
+	@$(MAKE) --no-print-directory apt APT_PACKAGES='$(DESKTOP_APT_PACKAGES)'
+	@touch $@
+
+# AMBFPP_DESKTOP_REQUIRED=1: a missing desktop package fails the test instead of skipping it.
+test-desktop: setup desktop-deps
+	AMBFPP_DESKTOP_REQUIRED=1 MPLBACKEND=Agg $(PY) -m pytest -q tests/test_desktop.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .hypothesis datasets/.cache

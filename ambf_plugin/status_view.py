@@ -76,7 +76,7 @@ def format_status(status):
               f"master {'up' if master.get('up', True) else 'DOWN'}"
               + (f", {master['restarts']} restart(s)" if master.get("restarts") else ""))
     rows = [f"{'object':<18}{'kind':<7}{'in Hz':>7}{'out Hz':>8}{'accepted':>10}{'hidden':>8}"
-            f"{'rejected':>9}  {'position':<26}last reject"]
+            f"{'rejected':>9}  {'position':<26}reject"]
     for name, o in sorted((status.get("objects") or {}).items()):
         rejected = sum(int(o.get(k) or 0) for k in ("nan", "non_unit", "out_of_order"))
         pos = o.get("position")
@@ -148,11 +148,11 @@ class StatusWindow:
     preview image, or :data:`NO_AMBF_TEXT`). ``tk`` is the tkinter module, ``feed`` a
     :class:`StatusFeed`, ``image`` a PNG/GIF path or None."""
 
-    def __init__(self, tk, feed, title="AMBF++", image=None, geometry="900x480+40+40"):
+    def __init__(self, tk, feed, title="AMBF++", image=None, geometry=None):
         self.tk, self.feed = tk, feed
         self.root = tk.Tk(className="ambfpp-status")
         self.root.title(title)
-        self.root.geometry(geometry)
+        self.root.geometry(geometry or default_geometry(self.root.winfo_screenwidth(), self.root.winfo_screenheight()))
         self.root.configure(background=_hex(BODY_RGB))
         self.mono = ("DejaVu Sans Mono", 11)
         banner = tk.Label(self.root, text=title, anchor="w", padx=16, pady=10, font=("DejaVu Sans", 20, "bold"),
@@ -199,6 +199,14 @@ class StatusWindow:
         self.root.mainloop()
 
 
+def default_geometry(screen_w, screen_h, width=1060, height=480, margin=40):
+    """Tk geometry ``WxH+X+Y``: ``width`` x ``height`` px at (margin, margin), shrunk to fit a
+    ``screen_w`` x ``screen_h`` screen with the same margin on the other side."""
+    w = max(200, min(width, screen_w - 2 * margin))
+    h = max(150, min(height, screen_h - 2 * margin))
+    return f"{w}x{h}+{margin}+{margin}"
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="python -m ambf_plugin.status_view",
                                 description="AMBF++ status window: plugin status, or a title and a preview image")
@@ -207,7 +215,7 @@ def build_parser():
     p.add_argument("--image", help="preview image (PNG or GIF) shown while there is no status")
     p.add_argument("--title", default="AMBF++", help="window and banner title (default AMBF++)")
     p.add_argument("--no-ros", action="store_true", help="never look for a ROS master")
-    p.add_argument("--geometry", default="900x480+40+40", help="Tk window geometry (default 900x480+40+40)")
+    p.add_argument("--geometry", help="Tk window geometry WxH+X+Y (default 1060x480+40+40, shrunk to fit the screen)")
     return p
 
 
