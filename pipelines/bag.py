@@ -249,8 +249,8 @@ class PoseExport:
     files: dict
 
     def summary(self):
-        return "\n".join(f"{topic}: {len(seq)} poses, {seq.n_hidden} hidden, {len(seq.invalid)} invalid → {path}"
-                         for topic, (path, seq) in self.files.items())
+        return "\n".join(f"{topic}: {len(seq)} poses, {seq.n_hidden} hidden, {len(seq.invalid)} invalid → "
+                         f"{path or 'no visible pose, not written'}" for topic, (path, seq) in self.files.items())
 
 
 def export_poses(path, out_dir, topics=None):
@@ -259,7 +259,8 @@ def export_poses(path, out_dir, topics=None):
     path: ROS 1 bag; out_dir: folder (created); topics: list of topic names (default: all pose
     topics). Each topic goes to ``out_dir/<tool_name(topic)>.tum``: header stamps (s, the
     tracker's clock), metres, T_frame_id_tool; hidden (stamp 0) and invalid messages are left out
-    and counted in the file's comment. Returns :class:`PoseExport`. Raises FileFormatError when
+    and counted in the file's comment; a topic with no visible pose writes no file. Returns
+    :class:`PoseExport`. Raises FileFormatError when
     the bag holds no pose topic, or a named topic is missing or not PoseStamped.
     """
     from .io import write_tum
@@ -280,5 +281,8 @@ def export_poses(path, out_dir, topics=None):
         seq = read_poses(path, t)
         note = (f"{t} from {Path(path).name}: frame {seq.frame_id or '?'}, {len(seq)} visible of "
                 f"{seq.n_messages} messages ({seq.n_hidden} hidden, {len(seq.invalid)} invalid left out)")
+        if len(seq) == 0:                     # hidden throughout: no file (a TUM needs a pose)
+            files[t] = (None, seq)
+            continue
         files[t] = (write_tum(out / f"{n}.tum", seq.times, seq.T, comment=note), seq)
     return PoseExport(files)

@@ -50,7 +50,8 @@ def _register_phantom(args):
 
 def _register_digitize(args):
     from .registration.digitize import digitize_files
-    res = digitize_files(args.pointer, args.tip, args.output, reference_tum=args.reference, max_dt=args.max_dt_ms * 1e-3)
+    res = digitize_files(args.pointer, args.tip, args.output, reference_tum=args.reference, max_dt=args.max_dt_ms * 1e-3,
+                         windows=args.windows, model_points=args.model_points)
     print(res.summary())
     print(f"wrote {args.output}")
 
@@ -143,7 +144,7 @@ def _video_deinterlace(args):
 def _sync_estimate(args):
     from .sync import sync_estimate
     est = sync_estimate(args.tracker, args.video, max_offset_s=args.max_offset_s, plot_path=args.plot,
-                        out_path=args.output)
+                        out_path=args.output, min_overlap_s=args.min_overlap_s)
     print(est.summary())
     for path in (args.plot, args.output):
         if path:
@@ -276,6 +277,10 @@ def build_parser():
     dg.add_argument("--tip", required=True, help="pivot result YAML (calibrate pivot): the tip in the pointer frame")
     dg.add_argument("--reference", help="TUM of the object's reference marker: points in its frame (default: tracker)")
     dg.add_argument("--max-dt-ms", type=float, default=2.0, help="pointer/reference stamp pairing window (default 2 ms)")
+    dg.add_argument("--windows", help="CSV t_start,t_end[,name]: keep the points inside (no name) or one mean "
+                    "point per named window (landmark touches)")
+    dg.add_argument("--model-points", help="with named windows: CSV name,x,y,z of the landmarks on the mesh; writes "
+                    "the pairs CSV that 'register phantom --landmarks' takes")
     dg.add_argument("-o", "--output", required=True, help="points CSV (x,y,z, metres) to write")
     dg.set_defaults(func=_register_digitize)
 
@@ -371,6 +376,8 @@ def build_parser():
     se.add_argument("tracker", help="TUM file of the tracker's poses")
     se.add_argument("video", help="TUM file of the video-derived poses (target pose per frame, by PnP)")
     se.add_argument("--max-offset-s", type=float, default=0.5, help="lag window ± (default 0.5 s)")
+    se.add_argument("--min-overlap-s", type=float, default=5.0,
+                    help="shortest overlap of the two streams a lag may rest on (default 5 s)")
     se.add_argument("--plot", help="PNG of the correlation and the aligned speeds")
     se.add_argument("-o", "--output", help="YAML with offset_s (and its 1σ, peak correlation) to write")
     se.set_defaults(func=_sync_estimate)

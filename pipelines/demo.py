@@ -88,14 +88,16 @@ class _Runner:
         argv = [os.fspath(a) if isinstance(a, Path) else str(a) for a in argv]
         shown = "ambfpp " + " ".join(os.path.relpath(a, self.out) if os.path.isabs(a) else a for a in argv)
         stage.commands.append(shown)
-        buf = io.StringIO()
-        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
             rc = main(argv)
-        text = buf.getvalue()
+        text = out.getvalue()
+        # progress bars redraw with \r: keep their last state in the log
+        errors = "\n".join(line.split("\r")[-1] for line in err.getvalue().splitlines())
         with self.log.open("a") as f:
-            f.write(f"$ {shown}\n{text}\n")
+            f.write(f"$ {shown}\n{text}{errors}\n\n")
         if rc:
-            raise AmbfppError(f"demo stage '{stage.title}' failed: {shown}\n{text.strip()}")
+            raise AmbfppError(f"demo stage '{stage.title}' failed: {shown}\n{(text + errors).strip()}")
         return text
 
     @contextlib.contextmanager
@@ -154,12 +156,15 @@ def _stage_stereo(run, ses, work, gt):
         st.notes.append("Calibration frames: " + text.strip().splitlines()[0]
                         + " — the board stood still at each station, so the frames are used as recorded.")
         run.cli(st, "calibrate", "stereo", ses / "calibration.bag", "--left-topic", LEFT_TOPIC,
-                "--right-topic", RIGHT_TOPIC, "--board", ses / "board.yaml", "--out", out)
-        for side in ("left", "right"):
+                "--right-topic", RIGHT_TOPIC, "--board", ses / "board.yaml", "--refine-intrinsics", "--out", out)
+        report = json.loads((out / "report.json").read_text())
+        for k, side in enumerate(("left", "right")):
             m = read_camera_yaml(out / f"{side}.yaml")
             K_true = np.array(gt["cameras"][side]["K"], float)
+            std = report["cameras"][k].get("std_intrinsics", {})
             for name, (i, j) in (("fx", (0, 0)), ("fy", (1, 1)), ("cx", (0, 2)), ("cy", (1, 2))):
-                st.rows.append((f"{side} {name}", f"{m.K[i, j]:.2f} px", f"{m.K[i, j] - K_true[i, j]:+.3f} px", "", ""))
+                st.rows.append((f"{side} {name}", f"{m.K[i, j]:.2f} px", f"{m.K[i, j] - K_true[i, j]:+.3f} px",
+                                f"{std[name]:.3f} px" if name in std else "", ""))
         rec = read_transform_yaml(out / "T_left_right.yaml")
         T_true = np.array(gt["T_left_right"], float)
         st.rows.append(("stereo RMS reprojection", f"{rec.residuals['stereo_rms_px']:.3f} px", "", "",
@@ -187,7 +192,7 @@ def _stage_hand_eye(run, ses, work, gt, frames_csv):
         run.cli(st, "video", "board-poses", frames_csv, "--camera", work / "calib" / "left.yaml",
                 "--board", ses / "board.yaml", "-o", eye)
         marker = work / "tracker" / "handeye" / "Microscope.tum"
-        run.cli(st, "sync", "estimate", marker, eye, "--plot", work / "handeye" / "offset.png",
+        run.cli(st, "sync", "estimate", marker, eye, "--max-offset-s", "0.15", "--min-overlap-s", "3", "--plot", work / "handeye" / "offset.png",
                 "-o", work / "handeye" / "offset.yaml")
         off = yaml.safe_load((work / "handeye" / "offset.yaml").read_text())
         st.rows.append(("tracker–video offset", f"{off['offset_s'] * 1e3:+.2f} ms",
@@ -228,15 +233,29 @@ def _stage_phantom(run, ses, work, gt):
     from .registration.phantom import load_mesh
     with run.stage("phantom registration (register digitize, register phantom)") as st:
         pts = work / "registration" / "phantom_points.csv"
-        run.cli(st, "register", "digitize", work / "tracker" / "digitization" / "Pointer.tum",
-                "--tip", work / "calib" / "pointer_tip.yaml",
-                "--reference", work / "tracker" / "digitization" / "Phantom.tum", "-o", pts)
+        digitize = ("register", "digitize", work / "tracker" / "digitization" / "Pointer.tum",
+                    "--tip", work / "calib" / "pointer_tip.yaml",
+                    "--reference", work / "tracker" / "digitization" / "Phantom.tum")
+        landmarks = ses / "digitization" / "landmarks.csv"
+        surface = ses / "digitization" / "surface.csv"
+        run.cli(st, *digitize, *(("--windows", surface) if surface.exists() else ()), "-o", pts)
         out = work / "registration" / "T_phantommarker_phantom.yaml"
-        run.cli(st, "register", "phantom", pts, ses / "meshes" / "phantom.stl", "--mesh-units", "mm", "-o", out)
+        if landmarks.exists():                   # touches of named landmarks: the start of ICP
+            pairs = work / "registration" / "landmark_pairs.csv"
+            run.cli(st, *digitize, "--windows", landmarks, "--model-points", ses / "cad" / "phantom_landmarks.csv",
+                    "-o", pairs)
+            start = ("--landmarks", pairs)
+            st.notes.append("ICP starts from the landmark touches (pointer resting on named points, windows from "
+                            "the recording's foot-pedal events), then fits the traced surface.")
+        else:                                    # no landmarks: a denser multi-start search
+            start = ("--n-starts", "400")
+        text = run.cli(st, "register", "phantom", pts, ses / "meshes" / "phantom.stl", "--mesh-units", "mm",
+                       *start, "-o", out)
+        st.notes.append(text.strip().splitlines()[0])
         rec = read_transform_yaml(out)
         T_true = np.array(gt["T_phantommarker_phantom"], float)
         st.rows += _transform_rows("T_phantommarker_phantom", rec.matrix, T_true, rec.covariance)
-        V = load_mesh(ses / "meshes" / "phantom.stl", scale=1e-3)[0]
+        V = np.asarray(load_mesh(ses / "meshes" / "phantom.stl", units="mm").vertices)
         d = (V @ rec.matrix[:3, :3].T + rec.matrix[:3, 3]) - (V @ T_true[:3, :3].T + T_true[:3, 3])
         st.rows.append(("surface displacement over the mesh", "", f"{np.sqrt((d ** 2).sum(1).mean()) * 1e3:.3f} mm RMS",
                         "", ""))
@@ -275,14 +294,15 @@ def _stage_session(run, ses, work, gt, offset, frames, reg):
 
 def _stage_labels(run, work, session_yaml):
     with run.stage("labels and training set (render, package, dataset verify)") as st:
-        run.cli(st, "render", session_yaml, "--out", work / "render", "--overlays", "4")
+        run.cli(st, "render", session_yaml, "--out", work / "render", "--overlays", "10")
         h5 = work / "train.h5"
         text = run.cli(st, "package", session_yaml, "-o", h5, "--no-progress")
         st.rows.append(("training set", text.strip().splitlines()[-1] if text.strip() else str(h5), "", "", ""))
         text = run.cli(st, "dataset", "verify", h5)
         st.rows.append(("dataset verify", text.strip().splitlines()[0], "", "", ""))
-        overlays = sorted((work / "render").rglob("overlay*.png")) or sorted((work / "render").rglob("*overlay*/*.png"))
-        st.images += [os.path.relpath(p, run.out) for p in overlays[:4]]
+        for cam in ("left", "right"):
+            shots = sorted((work / "render" / cam / "overlay").glob("*.png"), key=lambda p: int(p.stem) if p.stem.isdigit() else 0)
+            st.images += [os.path.relpath(p, run.out) for p in shots[:: max(len(shots) // 2, 1)][:2]]
     return h5
 
 
@@ -298,7 +318,8 @@ def _stage_end_to_end(run, ses, work, gt, h5, session_yaml):
         results = {}
         for cam in ("left", "right"):
             truth = {o: _truth_tum(ses / "ground_truth" / f"drilling_{cam}_{o}.tum") for o in ("drill", "phantom")}
-            results[cam] = evaluate_labels(h5, truth, session_yaml, camera=cam)
+            results[cam] = evaluate_labels(h5, truth, session_yaml, camera=cam,
+                                           truth_camera=ses / "ground_truth" / f"{cam}.yaml")
         figs = {}
         for cam, per in results.items():
             for obj, acc in per.items():
@@ -340,11 +361,11 @@ def _error_figure(results, path):
 def _stage_chain(run, work, gt):
     """First-order shares of the drill pose error per link (issue-3 chain analysis)."""
     from .calibration.chain import ChainLink, analyze_chain
-    from .io import read_transform_yaml, read_tum
+    from .io import read_camera_yaml, read_transform_yaml, read_tum
     with run.stage("which link limits the drill pose (analyze chain)") as st:
         noise = gt.get("tracker_noise", {})
-        s_t = float(noise.get("translation_sigma_m", 3e-5))
-        s_r = float(noise.get("rotation_sigma_rad", np.radians(0.015)))
+        s_t = float(noise.get("translation_sigma_m_per_axis", 3e-5))
+        s_r = float(noise.get("rotation_sigma_rad_per_axis", np.radians(0.015)))
         tool_cov = np.diag([s_t ** 2] * 3 + [s_r ** 2] * 3)
         mic = read_tum(work / "tracker" / "drilling" / "Microscope.tum")
         drill = read_tum(work / "tracker" / "drilling" / "Drill.tum")
@@ -355,12 +376,27 @@ def _stage_chain(run, work, gt):
                            inverse=True),
                  ChainLink(drill.T[len(drill.T) // 2], tool_cov, name="drill marker (tracker, one sample)")]
         a = analyze_chain(links, n_samples=0)
+        total = sum(c.target_covariance for c in a.contributions)
         for c in a.contributions:
             st.rows.append((c.name, f"{100 * c.share_translation:.0f} % of translation variance",
-                            f"{100 * c.share_rotation:.0f} % of rotation variance", "", ""))
-        worst = max(a.contributions, key=lambda c: c.share_translation)
-        st.notes.append(f"Largest share of the drill's translation variance: {worst.name}.")
-        return worst.name
+                            f"{100 * c.share_rotation:.0f} % of rotation variance",
+                            f"{np.sqrt(np.trace(c.target_covariance)) * 1e3:.3f} mm", ""))
+        st.rows.append(("rigid chain, all links", "", "", f"{np.sqrt(np.trace(total)) * 1e3:.3f} mm at the drill origin", ""))
+        # the camera model is no rigid link: a focal length off by δf/f scales PnP depths, so the
+        # hand-eye X and every label inherit a depth error of about (δf/f)·z
+        std = json.loads((work / "calib" / "report.json").read_text())["cameras"][0].get("std_intrinsics", {})
+        z = np.median(read_tum(work / "session" / "poses" / "left_drill.tum").T[:, 2, 3])
+        fx = read_camera_yaml(work / "calib" / "left.yaml").K[0, 0]
+        depth_sd = std.get("fx", float("nan")) / fx * z
+        st.rows.append(("left focal length (calibrate stereo)", f"σ_fx/fx = {100 * std.get('fx', float('nan')) / fx:.3f} %",
+                        "", f"{depth_sd * 1e3:.3f} mm along the optical axis at z = {z * 1e3:.0f} mm", ""))
+        shares = {c.name: np.trace(c.target_covariance) for c in a.contributions}
+        shares["left focal length (calibrate stereo)"] = depth_sd ** 2
+        worst = max(shares, key=shares.get)
+        st.notes.append(f"Largest predicted contribution to the drill's translation error: {worst}. The first-order "
+                        "chain analysis (Barfoot–Furgale) covers the rigid links; the focal-length line is the depth "
+                        "scale error that a calibrated camera passes on to PnP, the hand-eye X and the labels.")
+        return worst
 
 
 

@@ -174,3 +174,42 @@ def test_bag_export_writes_one_tum_per_tool(tmp_path):
     assert tool_name("/atracsys/Pointer/measured_cp") == "Pointer" and tool_name("/vicon/a/b") == "vicon_a_b"
     with pytest.raises(FileFormatError, match="not in the bag"):
         export_poses(bag, tmp_path / "o2", topics=["/atracsys/Nope/measured_cp"])
+
+
+def test_digitize_windows_give_landmark_pairs_and_spans(tmp_path):
+    rng = np.random.default_rng(8)
+    tip = np.array([0.0, 0.0, 0.12])
+    marks = {"a": [0.01, 0.0, 0.0], "b": [0.0, 0.02, 0.0], "c": [-0.01, -0.01, 0.005]}
+    times, T_ptr = [], []
+    t = 1.0
+    for name, p in marks.items():                      # 20 noisy samples resting on each landmark
+        for _ in range(20):
+            R = Rotation.from_rotvec(rng.normal(0, 0.3, 3)).as_matrix()
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, np.array(p) + rng.normal(0, 1e-5, 3) - R @ tip
+            T_ptr.append(T)
+            times.append(t)
+            t += 0.01
+        t += 0.5
+    write_tum(tmp_path / "ptr.tum", np.array(times), np.array(T_ptr))
+    write_transform_yaml(tmp_path / "tip.yaml", TransformRecord(matrix=np.block([[np.eye(3), tip[:, None]],
+                                                                                 [np.zeros((1, 3)), np.ones((1, 1))]]),
+                                                                parent="ptr", child="tip"))
+    (tmp_path / "win.csv").write_text("name,t_start,t_end\n" + "".join(
+        f"{n},{1.0 + k * 0.7 + 0.02},{1.0 + k * 0.7 + 0.17}\n" for k, n in enumerate(marks)))
+    model = {n: np.array(p) + [0.1, 0, 0] for n, p in marks.items()}          # the mesh is 10 cm away
+    (tmp_path / "model.csv").write_text("# units: m\nname,x,y,z\n" + "".join(
+        f"{n},{p[0]},{p[1]},{p[2]}\n" for n, p in reversed(list(model.items()))))
+    res = digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "pairs.csv",
+                         windows=tmp_path / "win.csv", model_points=tmp_path / "model.csv")
+    np.testing.assert_allclose(res.points, list(marks.values()), atol=1e-5)
+    from pipelines.io import read_point_pairs
+    pairs = read_point_pairs(tmp_path / "pairs.csv")
+    np.testing.assert_allclose(pairs.src - pairs.dst, np.tile([0.1, 0, 0], (3, 1)), atol=1e-5)
+    assert list(pairs.group) == list(marks)
+    (tmp_path / "span.csv").write_text("t_start,t_end\n1.0,1.195\n")             # the first landmark only
+    span = digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "s.csv", windows=tmp_path / "span.csv")
+    assert len(span.points) == 20 and len(read_points(tmp_path / "s.csv")) == 20
+    (tmp_path / "bad.csv").write_text("name,t_start,t_end\nz,50,51\n")
+    with pytest.raises(RegistrationError, match="window.*of z"):
+        digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "x.csv", windows=tmp_path / "bad.csv")

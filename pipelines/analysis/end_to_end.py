@@ -7,14 +7,16 @@ label and the truth exist:
 * translation error ‖t_label − t_true‖ (mm) and rotation error, the angle of
   R_labelᵀ R_true (°) — median and 95th percentile;
 * keypoint error (e.g. the drill tip): ‖T_label p − T_true p‖ (mm), p in the mesh frame;
-* mask IoU: the packaged mask of the object against the mask rendered from the true poses
-  with the same renderer, camera model and meshes (so only the poses differ), over frames where
-  either mask has pixels; median and 5th percentile.
+* mask IoU: the packaged mask of the object against the mask rendered with the same renderer
+  and meshes from the true poses through the true camera (what the real frame shows; or the
+  calibrated camera, which judges the poses alone), over frames where either mask has pixels;
+  median and 5th percentile.
 
 The truth is a TUM file of T_cam_obj at the frame times (video clock), as the sample session's
 ``ground_truth/`` folder holds it.
 """
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,15 +72,17 @@ def pose_errors(T_est, T_true, point=None):
 
 
 def evaluate_labels(h5_path, truth, session, camera="left", objects=None, compare_masks=True, backend="pyrender",
-                    progress=False):
+                    progress=False, truth_camera=None):
     """Compare a training set's labels with ground truth.
 
     h5_path: the packaged HDF5 (read with :class:`pipelines.dataset.FrameDataset`). truth:
     {object name: (times (F,) s, T_cam_obj (F, 4, 4))} for ``camera``, at its frame times (within
     1 µs). session: the session (path or :class:`pipelines.session.Session`) the set was made
     from, for the meshes and the camera model. objects: names to judge (default: all in
-    ``truth``). compare_masks: render masks from the true poses and compute IoU. Returns
-    {object: :class:`LabelAccuracy`}.
+    ``truth``). compare_masks: render masks from the true poses and compute IoU. truth_camera:
+    the true camera (:class:`pipelines.io.CameraModel` or camera YAML) for those masks — what the
+    real frame shows; default the session's calibrated camera, which then only judges the poses.
+    Returns {object: :class:`LabelAccuracy`}.
     """
     from ..dataset.loader import FrameDataset
     from ..render.labels import LabelRenderer, _as_session, camera_plan
@@ -105,7 +109,11 @@ def evaluate_labels(h5_path, truth, session, camera="left", objects=None, compar
     if compare_masks:
         renderer = LabelRenderer.from_session(ses, backend=backend)
         cam = ses.cameras[camera]
-        plan = camera_plan(cam.model, rectified=cam.rectified)
+        model = cam.model
+        if truth_camera is not None:
+            from ..io import read_camera_yaml
+            model = read_camera_yaml(truth_camera) if isinstance(truth_camera, (str, os.PathLike)) else truth_camera
+        plan = camera_plan(model, rectified=cam.rectified)
     per = {name: {"t": [], "dt": [], "dr": [], "dk": [], "iou": []} for name in names}
     kps = {name: next(iter(ses.objects[name].keypoints.items()), (None, None)) for name in names}
     try:

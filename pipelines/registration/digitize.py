@@ -65,12 +65,63 @@ def digitize_points(pointer_times, T_tracker_pointer, tip, ref_times=None, T_tra
     return DigitizedPoints(local, t_p[i], len(t_p) - len(i), frame)
 
 
-def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.002):
+def read_windows(path):
+    """Time windows CSV: header ``t_start,t_end`` (seconds, tracker clock) and optionally
+    ``name``; '#' comments. Returns a list of (name or None, t_start, t_end). Errors name the line."""
+    import csv
+    from ..errors import FileFormatError
+    from ..io import _read_lines
+    rows = [(n, ln) for n, ln in enumerate(_read_lines(path), 1) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not rows:
+        raise FileFormatError(path, None, "empty: expected a header t_start,t_end[,name]")
+    header = [h.strip() for h in next(csv.reader([rows[0][1]]))]
+    if "t_start" not in header or "t_end" not in header:
+        raise FileFormatError(path, rows[0][0], f"header must name t_start and t_end (and optionally name), got {','.join(header)}")
+    a, b = header.index("t_start"), header.index("t_end")
+    c = header.index("name") if "name" in header else None
+    out = []
+    for lineno, text in rows[1:]:
+        f = [x.strip() for x in next(csv.reader([text]))]
+        if len(f) != len(header):
+            raise FileFormatError(path, lineno, f"expected {len(header)} fields ({','.join(header)}), got {len(f)}")
+        try:
+            t0, t1 = float(f[a]), float(f[b])
+        except ValueError:
+            raise FileFormatError(path, lineno, f"t_start/t_end: expected numbers, got {f[a]!r}, {f[b]!r}") from None
+        if not t1 > t0:
+            raise FileFormatError(path, lineno, f"t_end {t1} must be after t_start {t0}")
+        out.append((f[c] if c is not None else None, t0, t1))
+    if not out:
+        raise FileFormatError(path, None, "no windows after the header")
+    return out
+
+
+def _read_named_points(path):
+    """name → (3,) m from a CSV with ``name,x,y,z`` (``# units:`` as :func:`pipelines.io.read_points`)."""
+    from ..errors import FileFormatError
+    from ..io import _read_length_table
+    P, names = _read_length_table(path, ("x", "y", "z"), "name")
+    if names is None:
+        raise FileFormatError(path, None, "expected a 'name' column (name,x,y,z) to pair the landmarks by name")
+    return dict(zip(names, P))
+
+
+def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.002, windows=None, model_points=None):
     """:func:`digitize_points` on files: the pointer's TUM (stamp-0 lines = hidden), the pivot
     result YAML (its translation is the tip in the pointer frame) and optionally the reference
-    marker's TUM; writes the points CSV (x,y,z, metres) that ``register phantom`` reads."""
-    from ..io import read_transform_yaml, write_points
+    marker's TUM. Without ``windows`` it writes every point (x,y,z CSV, metres: what ``register
+    phantom`` reads). With a windows CSV (:func:`read_windows`) without names only the points
+    inside the windows are kept (e.g. the span where the pointer slid over the surface); with
+    names (landmark touches, e.g. foot-pedal events) each window gives one point, the mean tip
+    over it, written as ``name,x,y,z``, or, with ``model_points`` (``name,x,y,z`` of the same
+    landmarks on the mesh), as the paired CSV (src = mesh, dst = digitised) that ``register
+    phantom --landmarks`` takes. Returns :class:`DigitizedPoints` (the points written).
+    """
+    import csv
+    import io as _io
+    from ..io import PointPairs, atomic_write, read_transform_yaml, write_point_pairs, write_points
     from ..sync.streams import HIDDEN_STAMP, read_tracker_tum
+
     def visible(path):
         traj = read_tracker_tum(path)
         keep = traj.times != HIDDEN_STAMP
@@ -82,6 +133,36 @@ def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.
     t_r, T_r = visible(reference_tum) if reference_tum else (None, None)
     res = digitize_points(t_p, T_p, tip, t_r, T_r, max_dt,
                           frame="tracker" if reference_tum is None else Path(reference_tum).stem)
-    write_points(out_csv, res.points, comment=f"digitised with {pointer_tum} (tip from {tip_yaml})"
-                 + (f" in the frame of {reference_tum}" if reference_tum else " in the tracker frame"))
-    return res
+    where = f"digitised with {pointer_tum} (tip from {tip_yaml})" + (
+        f" in the frame of {reference_tum}" if reference_tum else " in the tracker frame")
+    if windows is None:
+        write_points(out_csv, res.points, comment=where)
+        return res
+    wins = read_windows(windows)
+    inside = [(res.times >= t0) & (res.times <= t1) for _, t0, t1 in wins]
+    if wins[0][0] is None:
+        keep = np.any(inside, axis=0)
+        if not keep.any():
+            raise RegistrationError(f"{windows}: no digitised point lies inside the windows")
+        write_points(out_csv, res.points[keep], comment=f"{where}; inside the windows of {windows}")
+        return DigitizedPoints(res.points[keep], res.times[keep], res.n_unpaired, res.frame)
+    empty = [name for (name, _, _), m in zip(wins, inside) if not m.any()]
+    if empty:
+        raise RegistrationError(f"{windows}: no digitised point inside the window(s) of {', '.join(empty)}")
+    names = [w[0] for w in wins]
+    P = np.array([res.points[m].mean(axis=0) for m in inside])
+    T = np.array([res.times[m].mean() for m in inside])
+    if model_points is not None:
+        model = _read_named_points(model_points)
+        missing = [n for n in names if n not in model]
+        if missing:
+            raise RegistrationError(f"{model_points}: no model point named {', '.join(missing)} (has {', '.join(model)})")
+        write_point_pairs(out_csv, PointPairs(np.array([model[n] for n in names]), P, np.array(names)))
+    else:
+        buf = _io.StringIO()
+        buf.write(f"# {where}; one mean point per window of {windows}\n# units: m\n")
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(("name", "x", "y", "z"))
+        w.writerows([n, *map(repr, map(float, p))] for n, p in zip(names, P))
+        atomic_write(out_csv, buf.getvalue())
+    return DigitizedPoints(P, T, res.n_unpaired, res.frame)
