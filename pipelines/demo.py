@@ -86,7 +86,8 @@ class _Runner:
     def cli(self, stage, *argv):
         from .cli import main
         argv = [os.fspath(a) if isinstance(a, Path) else str(a) for a in argv]
-        shown = "ambfpp " + " ".join(os.path.relpath(a, self.out) if os.path.isabs(a) else a for a in argv)
+        shown = "ambfpp " + " ".join(os.path.relpath(a, self.out) if os.path.isabs(a) and os.path.exists(a)
+                                     else a for a in argv)
         stage.commands.append(shown)
         out, err = io.StringIO(), io.StringIO()
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -300,8 +301,12 @@ def _stage_labels(run, work, session_yaml):
         st.rows.append(("training set", text.strip().splitlines()[-1] if text.strip() else str(h5), "", "", ""))
         text = run.cli(st, "dataset", "verify", h5)
         st.rows.append(("dataset verify", text.strip().splitlines()[0], "", "", ""))
-        for cam in ("left", "right"):
-            shots = sorted((work / "render" / cam / "overlay").glob("*.png"), key=lambda p: int(p.stem) if p.stem.isdigit() else 0)
+        from .session import read_session
+        ses_read = read_session(session_yaml)
+        for cam in ("left", "right"):                 # two overlays per camera with the drill in view
+            with_drill = set(np.flatnonzero(np.isfinite(ses_read.cameras[cam].poses["drill"][:, 0, 0])))
+            shots = [p for p in sorted((work / "render" / cam / "overlay").glob("*.png"))
+                     if p.stem.isdigit() and int(p.stem) in with_drill]
             st.images += [os.path.relpath(p, run.out) for p in shots[:: max(len(shots) // 2, 1)][:2]]
     return h5
 
@@ -462,7 +467,7 @@ def _markdown(stages, summary_rows, ses, total_s):
     return "\n".join(lines)
 
 
-def _html(stages, summary, ses, total_s):
+def _html(stages, summary, ses, total_s, notes=()):
     esc = html.escape
 
     def table(header, rows):
@@ -476,7 +481,8 @@ def _html(stages, summary, ses, total_s):
              "border:1px solid #ccc;margin:4px 0}.fail{color:#b00}.ok{color:#070}</style></head><body>",
              "<h1>AMBF++ demo: the whole chain on the sample rig session</h1>",
              f"<p>Session: <code>{esc(str(ses))}</code> (synthetic, seeded; ground truth beside it). "
-             f"Total time {total_s:.0f} s.</p>", "<h2>Summary</h2>", table(*summary)]
+             f"Total time {total_s:.0f} s.</p>", "<h2>Summary</h2>", table(*summary),
+             *(f"<p>{esc(n.replace('**', ''))}</p>" for n in notes)]
     for i, st in enumerate(stages, 1):
         parts.append(f"<h2>{i}. {esc(st.title)}</h2><p>{st.seconds:.1f} s.</p>")
         if st.commands:
@@ -514,14 +520,13 @@ def _summary(figs, limiting):
     return md, (header, rows), met_all
 
 
-def run_demo(out_dir, session_dir=None, echo=print, quick=False):
+def run_demo(out_dir, session_dir=None, echo=print):
     """Run the whole chain on the sample session and write ``out_dir/report.md`` and
     ``report.html`` (plots and overlays beside them; the intermediate files under
     ``out_dir/work``; every command's output in ``commands.log``).
 
     out_dir: output folder (replaced). session_dir: an existing sample session (default: the
-    cached one, generated on first use; ``quick`` generates the small test variant). echo:
-    progress printer. Returns a dict with ``summary`` (Markdown), ``figures`` {(camera, object):
+    cached one, generated on first use, about 40 s). echo: progress printer. Returns a dict with ``summary`` (Markdown), ``figures`` {(camera, object):
     stats}, ``targets_met`` and the report paths.
     """
     t0 = time.perf_counter()
@@ -534,7 +539,7 @@ def run_demo(out_dir, session_dir=None, echo=print, quick=False):
     with run.stage("sample session (datasets/make_sample_session.py, cached)") as st:
         gen = load_generator()
         if session_dir is None:
-            session_dir = gen.ensure_sample_session(quick=quick) if quick else gen.ensure_sample_session()
+            session_dir = gen.ensure_sample_session()
         ses = Path(session_dir).resolve()
         st.rows.append(("session folder", str(ses), "", "", ""))
     gt = yaml.safe_load((ses / "ground_truth.yaml").read_text())
@@ -559,7 +564,8 @@ def run_demo(out_dir, session_dir=None, echo=print, quick=False):
     md_summary, html_summary, met = _summary(figs, limiting)
     from .io import atomic_write
     report_md = atomic_write(out / "report.md", _markdown(run.stages, md_summary, ses, total))
-    report_html = atomic_write(out / "report.html", _html(run.stages, html_summary, ses, total))
+    report_html = atomic_write(out / "report.html", _html(run.stages, html_summary, ses, total,
+                                                          [ln for ln in md_summary if ln and not ln.startswith("|")]))
     atomic_write(out / "summary.json", json.dumps(
         {"figures": {f"{c}/{o}": s for (c, o), s in figs.items()}, "targets": TARGETS, "targets_met": met,
          "limiting_link": limiting, "seconds": total,

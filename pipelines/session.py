@@ -93,6 +93,8 @@ def _path(path, root, where, value):
 
 
 def _unknown(path, doc, allowed, where):
+    if not isinstance(doc, dict):
+        raise FileFormatError(path, None, f"{where}: expected a mapping, got {type(doc).__name__}")
     extra = sorted(set(doc) - allowed)
     if extra:
         raise FileFormatError(path, None, f"{where}: unknown key(s) {', '.join(extra)} "

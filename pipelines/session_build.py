@@ -54,6 +54,7 @@ import yaml
 from . import geometry
 from .errors import FileFormatError
 from .io import atomic_write, read_camera_yaml, read_transform_yaml, read_yaml_mapping, write_tum
+from .session import _path, _unknown
 
 TOP_KEYS = {"name", "offset_s", "max_gap_s", "rig", "cameras", "stereo", "objects"}
 RIG_KEYS = {"marker", "hand_eye", "static"}
@@ -88,24 +89,6 @@ def _need(spec_path, doc, key, where):
     if key not in doc:
         raise FileFormatError(spec_path, None, f"{where}: missing key '{key}'")
     return doc[key]
-
-
-def _file(spec_path, root, value, where):
-    if not isinstance(value, str) or not value:
-        raise FileFormatError(spec_path, None, f"{where}: expected a file path, got {value!r}")
-    p = (root / value).resolve()
-    if not p.exists():
-        raise FileFormatError(spec_path, None, f"{where}: no such file '{value}'")
-    return p
-
-
-def _unknown(spec_path, doc, allowed, where):
-    if not isinstance(doc, dict):
-        raise FileFormatError(spec_path, None, f"{where}: expected a mapping, got {type(doc).__name__}")
-    extra = sorted(set(doc) - allowed)
-    if extra:
-        raise FileFormatError(spec_path, None, f"{where}: unknown key(s) {', '.join(extra)} "
-                                               f"(expected some of {', '.join(sorted(allowed))})")
 
 
 def mean_pose(T):
@@ -147,8 +130,8 @@ def build_session(spec_path, out_dir):
     max_gap = doc.get("max_gap_s")
     rig = _need(spec_path, doc, "rig", "spec")
     _unknown(spec_path, rig, RIG_KEYS, "rig")
-    rig_track = _file(spec_path, root, _need(spec_path, rig, "marker", "rig"), "rig.marker")
-    X = read_transform_yaml(_file(spec_path, root, _need(spec_path, rig, "hand_eye", "rig"), "rig.hand_eye")).matrix
+    rig_track = _path(spec_path, root, "rig.marker", _need(spec_path, rig, "marker", "rig"))
+    X = read_transform_yaml(_path(spec_path, root, "rig.hand_eye", _need(spec_path, rig, "hand_eye", "rig"))).matrix
     cams = _need(spec_path, doc, "cameras", "spec")
     objs = _need(spec_path, doc, "objects", "spec")
     if not isinstance(cams, dict) or not cams or not isinstance(objs, dict) or not objs:
@@ -172,16 +155,16 @@ def build_session(spec_path, out_dir):
         if ("marker" in od) == ("fixed" in od):
             raise FileFormatError(spec_path, None, f"{where}: give either 'marker' (+ 'marker_to_object') or 'fixed'")
         if "fixed" in od:
-            obj_links[name] = (None, read_transform_yaml(_file(spec_path, root, od["fixed"], f"{where}.fixed")).matrix)
+            obj_links[name] = (None, read_transform_yaml(_path(spec_path, root, f"{where}.fixed", od["fixed"])).matrix)
         else:
             m2o = od.get("marker_to_object")
-            M = np.eye(4) if m2o is None else read_transform_yaml(_file(spec_path, root, m2o, f"{where}.marker_to_object")).matrix
-            obj_links[name] = (_file(spec_path, root, od["marker"], f"{where}.marker"), M)
+            M = np.eye(4) if m2o is None else read_transform_yaml(_path(spec_path, root, f"{where}.marker_to_object", m2o)).matrix
+            obj_links[name] = (_path(spec_path, root, f"{where}.marker", od["marker"]), M)
     session = {"name": str(doc.get("name", spec_path.stem)), "cameras": {}, "objects": {}, "poses": {}}
     if doc.get("stereo"):
-        session["stereo"] = rel(_file(spec_path, root, doc["stereo"], "stereo"))
+        session["stereo"] = rel(_path(spec_path, root, "stereo", doc["stereo"]))
     for name, od in objs.items():
-        entry = {"mesh": rel(_file(spec_path, root, _need(spec_path, od, "mesh", f"objects.{name}"), f"objects.{name}.mesh")),
+        entry = {"mesh": rel(_path(spec_path, root, f"objects.{name}.mesh", _need(spec_path, od, "mesh", f"objects.{name}"))),
                  "units": od.get("units", "m"), "id": _need(spec_path, od, "id", f"objects.{name}")}
         if od.get("keypoints"):
             entry["keypoints"] = od["keypoints"]
@@ -190,11 +173,11 @@ def build_session(spec_path, out_dir):
     for cam, cd in cams.items():
         where = f"cameras.{cam}"
         _unknown(spec_path, cd, CAMERA_KEYS, where)
-        cam_yaml = _file(spec_path, root, _need(spec_path, cd, "camera", where), f"{where}.camera")
+        cam_yaml = _path(spec_path, root, f"{where}.camera", _need(spec_path, cd, "camera", where))
         read_camera_yaml(cam_yaml)                                   # fail here, not in render
-        frames_csv = _file(spec_path, root, _need(spec_path, cd, "frames", where), f"{where}.frames")
+        frames_csv = _path(spec_path, root, f"{where}.frames", _need(spec_path, cd, "frames", where))
         T_rig_cam = (np.eye(4) if cd.get("T_rig_camera") is None else
-                     read_transform_yaml(_file(spec_path, root, cd["T_rig_camera"], f"{where}.T_rig_camera")).matrix)
+                     read_transform_yaml(_path(spec_path, root, f"{where}.T_rig_camera", cd["T_rig_camera"])).matrix)
         times = read_frame_times(frames_csv).times
         n_frames[cam] = len(times)
         if T_rig_static is not None:
