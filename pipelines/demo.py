@@ -86,8 +86,11 @@ class _Runner:
     def cli(self, stage, *argv):
         from .cli import main
         argv = [os.fspath(a) if isinstance(a, Path) else str(a) for a in argv]
-        shown = "ambfpp " + " ".join(os.path.relpath(a, self.out) if os.path.isabs(a) and os.path.exists(a)
-                                     else a for a in argv)
+        here = os.path.abspath(self.out)               # paths shown relative to the report
+        topics = {"--topic", "--left-topic", "--right-topic"}
+        shown = "ambfpp " + " ".join(os.path.relpath(os.path.abspath(a), here)
+                                     if os.sep in a and not (k and argv[k - 1] in topics) else a
+                                     for k, a in enumerate(argv))
         stage.commands.append(shown)
         out, err = io.StringIO(), io.StringIO()
         with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -197,7 +200,9 @@ def _stage_hand_eye(run, ses, work, gt, frames_csv):
                 "-o", work / "handeye" / "offset.yaml")
         off = yaml.safe_load((work / "handeye" / "offset.yaml").read_text())
         st.rows.append(("tracker–video offset", f"{off['offset_s'] * 1e3:+.2f} ms",
-                        f"{(off['offset_s'] - gt['offset_s']) * 1e3:+.3f} ms", f"{off['offset_std_s'] * 1e3:.3f} ms", ""))
+                        f"{(off['offset_s'] - gt['offset_s']) * 1e3:+.3f} ms",
+                        _fmt(off["offset_std_s"] * 1e3, ".3f") + " ms" if np.isfinite(off["offset_std_s"])
+                        else "— (too short for block estimates)", ""))
         st.images.append(os.path.relpath(work / "handeye" / "offset.png", run.out))
         hand = work / "handeye" / "T_tracker_microscope_marker.tum"
         run.cli(st, "sync", "pair", marker, frames_csv, "--offset-s", repr(off["offset_s"]), "-o", hand,

@@ -185,7 +185,7 @@ def _peak(r, n, min_n):
 
 def estimate_time_offset(times_a, T_a, times_b, T_b, max_offset_s=0.5, grid_hz=500.0, diff_s=None,
                          smooth_s=None, max_gap_s=None, min_overlap_s=5.0, min_speed_deg_s=5.0,
-                         min_correlation=0.5, n_blocks=4):
+                         min_correlation=0.5, n_blocks=4, min_block_s=5.0):
     """Estimate the clock offset between pose stream a (tracker) and pose stream b (video).
 
     times_a (N,), T_a (N, 4, 4): stream a in recorded order, stamp 0 = hidden (never used).
@@ -205,7 +205,9 @@ def estimate_time_offset(times_a, T_a, times_b, T_b, max_offset_s=0.5, grid_hz=5
     of valid pairs a lag needs. min_speed_deg_s: the 90th percentile of each |ω| must reach it.
     min_correlation: lowest accepted peak (0.5: unrelated motions give about 0.1, a side lobe of
     a quasi-periodic motion about 0.4, a true peak 0.9 or more). n_blocks: blocks of stream b
-    for the standard error.
+    for the standard error; fewer when blocks would be shorter than ``min_block_s`` (a block of a
+    second or two of slow motion has no reliable peak of its own), and none (``offset_std_s``
+    NaN) when fewer than two fit.
 
     Returns :class:`OffsetEstimate` with ``pose_a(t + offset_s) ≈ pose_b(t)``. Raises SyncError
     on bad streams, an overlap shorter than min_overlap_s, no motion, a peak on the edge of the
@@ -260,8 +262,11 @@ def estimate_time_offset(times_a, T_a, times_b, T_b, max_offset_s=0.5, grid_hz=5
                         f"±{max_offset_s:g} s?)")
     offset = float(lags[k] + shift * dt)
 
-    blocks = np.full(max(int(n_blocks), 0), np.nan)
     vb = np.flatnonzero(np.isfinite(wb) & (grid >= lo) & (grid <= hi))
+    n_fit = int(vb.size * dt // float(min_block_s)) if min_block_s > 0 else int(n_blocks)
+    blocks = np.full(max(min(int(n_blocks), n_fit), 0), np.nan)
+    if blocks.size < 2:
+        blocks = np.full(0, np.nan)
     for j, idx in enumerate(np.array_split(vb, len(blocks)) if len(blocks) else []):
         wbj = np.full_like(wb, np.nan)
         wbj[idx] = wb[idx]
@@ -274,7 +279,8 @@ def estimate_time_offset(times_a, T_a, times_b, T_b, max_offset_s=0.5, grid_hz=5
     settings = {"max_offset_s": float(max_offset_s), "grid_hz": float(grid_hz), "diff_s": diff_s,
                 "smooth_s": smooth_s, "max_gap_a_s": sa.max_gap_s, "max_gap_b_s": sb.max_gap_s,
                 "min_overlap_s": float(min_overlap_s), "min_speed_deg_s": float(min_speed_deg_s),
-                "min_correlation": float(min_correlation), "n_blocks": int(n_blocks),
+                "min_correlation": float(min_correlation), "n_blocks": int(blocks.size),
+                "min_block_s": float(min_block_s),
                 "hidden_a": sa.n_hidden, "hidden_b": sb.n_hidden}
     return OffsetEstimate(offset, float(r[k]), lags, np.where(n >= min_n, r, np.nan), int(n[k]), dt, grid,
                           wa, wb, blocks, std, settings)
