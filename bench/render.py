@@ -7,9 +7,10 @@ Scene: a drill (cylinder + cone) sweeping across a phantom (rounded box), pinhol
 frame. Prints a Markdown table: coverage, faces, ms/frame (median over the frames; the
 methods take turns in blocks of all frames, so that load from other processes hits them alike) of
 
-- baseline: ``OffscreenRenderer(1920, 1080).render(scene, SEG)`` of both objects each frame (the
-  same renderer and scene reused, node poses set per frame), mask decoded from the colours and
-  depth read back: mask + depth only, no visible fractions, boxes or keypoints;
+- baseline: ``OffscreenRenderer(1920, 1080).render(scene, SEG)`` of both objects each frame (meshes
+  uploaded with pyrender's defaults; the same renderer and scene reused, node poses set per
+  frame), mask decoded from the colours and depth read back: mask + depth only, no visible
+  fractions, boxes or keypoints;
 - baseline + cache fix: the same with pyrender's shader-program cache keyed without the OSMesa
   context pointer (see ``pipelines.render.backends._stable_program_cache``);
 - ours: :meth:`pipelines.render.LabelRenderer.render` (each object rendered alone in the
@@ -69,7 +70,7 @@ class Baseline:
         import trimesh
         self.pr = pyrender
         self.scene = pyrender.Scene(bg_color=[0, 0, 0, 0])
-        self.nodes = [self.scene.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(V, F, process=False), smooth=False))
+        self.nodes = [self.scene.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(V, F, process=False)))
                       for V, F in mesh_list]
         cam = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=0.05, zfar=2.0)
         self.scene.add(cam, pose=np.diag([1.0, -1.0, -1.0, 1.0]))
