@@ -17,8 +17,10 @@ cached) is processed with the public command line only, one ``ambfpp`` call per 
 11. ``session build``         T_cam_obj per drilling frame for both cameras
 12. ``render``                masks, depth, keypoints + overlays on the real frames
 13. ``package`` / ``dataset verify``   the HDF5 training set
-14. end-to-end: the drill's packaged labels against the true poses, masks against masks rendered
-    from the true poses, and the chain sensitivity that says which link limits the result.
+14. the chain sensitivity (``analyze chain``'s first-order propagation) that predicts the drill
+    pose error and says which link limits it;
+15. end-to-end: the drill's packaged labels against the true poses (and that prediction), masks
+    against masks rendered from the true poses through the true camera.
 
 Each stage's result is compared with the ground truth and with its own predicted uncertainty;
 ``report.md`` and ``report.html`` (with the plots and overlays) go to the output folder, and a
@@ -322,7 +324,7 @@ def _truth_tum(path):
     return tr.times, tr.T
 
 
-def _stage_end_to_end(run, ses, work, gt, h5, session_yaml):
+def _stage_end_to_end(run, ses, work, gt, h5, session_yaml, predicted):
     from .analysis.end_to_end import evaluate_labels
     with run.stage("end-to-end accuracy of the packaged labels") as st:
         results = {}
@@ -335,11 +337,14 @@ def _stage_end_to_end(run, ses, work, gt, h5, session_yaml):
             for obj, acc in per.items():
                 s = acc.stats()
                 figs[(cam, obj)] = s
+                p_t, p_r = predicted[cam] if obj == "drill" else ("", "")
                 st.rows.append((f"{cam} {obj} translation", f"{acc.n_compared} frames",
-                                f"median {s['translation_median_mm']:.3f} / p95 {s['translation_p95_mm']:.3f} mm", "",
+                                f"median {s['translation_median_mm']:.3f} / p95 {s['translation_p95_mm']:.3f} mm",
+                                f"{p_t:.3f} mm RMS" if p_t != "" else "",
                                 f"{REFERENCE['tool_translation_mm']} mm (reference system)" if obj == "drill" else ""))
                 st.rows.append((f"{cam} {obj} rotation", "",
-                                f"median {s['rotation_median_deg']:.3f} / p95 {s['rotation_p95_deg']:.3f}°", "",
+                                f"median {s['rotation_median_deg']:.3f} / p95 {s['rotation_p95_deg']:.3f}°",
+                                f"{p_r:.3f}° RMS" if p_r != "" else "",
                                 f"~{REFERENCE['pose_deg']}° (reference system)" if obj == "drill" else ""))
                 if acc.keypoint:
                     st.rows.append((f"{cam} {obj} {acc.keypoint}", "",
@@ -387,6 +392,9 @@ def _stage_chain(run, work, gt):
                  ChainLink(drill.T[len(drill.T) // 2], tool_cov, name="drill marker (tracker, one sample)")]
         a = analyze_chain(links, n_samples=0)
         total = sum(c.target_covariance for c in a.contributions)
+        LR = read_transform_yaml(work / "calib" / "T_left_right.yaml")
+        right = analyze_chain([ChainLink(LR.matrix, LR.covariance if LR.covariance is not None else np.zeros((6, 6)),
+                                         name="stereo T_left_right", inverse=True), *links], n_samples=0)
         for c in a.contributions:
             st.rows.append((c.name, f"{100 * c.share_translation:.0f} % of translation variance",
                             f"{100 * c.share_rotation:.0f} % of rotation variance",
@@ -406,7 +414,12 @@ def _stage_chain(run, work, gt):
         st.notes.append(f"Largest predicted contribution to the drill's translation error: {worst}. The first-order "
                         "chain analysis (Barfoot–Furgale) covers the rigid links; the focal-length line is the depth "
                         "scale error that a calibrated camera passes on to PnP, the hand-eye X and the labels.")
-        return worst
+
+        def predicted(analysis):              # (RMS translation mm, RMS rotation °), focal depth added
+            cov_p = sum(c.target_covariance for c in analysis.contributions)
+            cov_r = sum(c.pose_covariance[3:, 3:] for c in analysis.contributions)
+            return (float(np.sqrt(np.trace(cov_p) + depth_sd ** 2) * 1e3), float(np.degrees(np.sqrt(np.trace(cov_r)))))
+        return worst, {"left": predicted(a), "right": predicted(right)}
 
 
 
@@ -557,8 +570,8 @@ def run_demo(out_dir, session_dir=None, echo=print):
     frames_dr = _stage_deinterlace(run, ses, work, "drilling", sides=("left", "right"))
     session_yaml = _stage_session(run, ses, work, gt, offset, frames_dr, reg)
     h5 = _stage_labels(run, work, session_yaml)
-    figs = _stage_end_to_end(run, ses, work, gt, h5, session_yaml)
-    limiting = _stage_chain(run, work, gt)
+    limiting, predicted = _stage_chain(run, work, gt)
+    figs = _stage_end_to_end(run, ses, work, gt, h5, session_yaml, predicted)
     with run.stage("haptic → tracker registration (recorded sample, register evaluate)") as st:
         text = haptic_tracker_evaluation(out)
         st.rows += [tuple(c.strip() for c in line.strip("|").split("|"))[:5] for line in text.splitlines()
