@@ -147,7 +147,7 @@ def _qrotate(q, v):
 
 def command_pose(chain, position, quaternion_xyzw):
     """:func:`world_pose` for one input given as position + unit quaternion, as position +
-    quaternion, in plain Python floats: the node's per-message path (about 5 µs here, against
+    quaternion, in plain Python floats: the node's per-message path (about 2 µs here, against
     about 45 µs through scipy ``Rotation`` and 500 µs through the checked 4×4 conversions of
     ``pipelines.geometry``; under the GIL every µs of the callback is shared by all tools).
 

@@ -118,11 +118,6 @@ class _Runner:
         self.echo(f"     done in {st.seconds:.1f} s")
 
 
-def _rot_deg(Ra, Rb):
-    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def _sigmas(cov):
     """(σ translation mm, σ rotation °) of a 6×6 covariance: √trace of each block."""
     if cov is None:
@@ -131,11 +126,13 @@ def _sigmas(cov):
     return float(np.sqrt(np.trace(cov[:3, :3])) * 1e3), float(np.degrees(np.sqrt(np.trace(cov[3:, 3:]))))
 
 
-def _transform_rows(label, T_est, T_true, cov=None, ref=("—", "—")):
+def _transform_rows(label, T_est, T_true, cov=None):
+    from .geometry import pose_error
     s_t, s_r = _sigmas(cov)
+    dt, dr = pose_error(T_est, T_true)
     return [(f"{label} translation", f"{np.linalg.norm(T_est[:3, 3]) * 1e3:.3f} mm (‖t‖)",
-             f"{np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) * 1e3:.3f} mm", f"{s_t:.3f} mm", ref[0]),
-            (f"{label} rotation", "", f"{_rot_deg(T_est[:3, :3], T_true[:3, :3]):.4f}°", f"{s_r:.4f}°", ref[1])]
+             f"{dt * 1e3:.3f} mm", f"{s_t:.3f} mm", "—"),
+            (f"{label} rotation", "", f"{np.degrees(dr):.4f}°", f"{s_r:.4f}°", "—")]
 
 
 def _fmt(v, spec):
@@ -228,12 +225,12 @@ def _stage_pivots(run, work, gt):
             tip_true = np.array(gt[key], float)
             err = np.linalg.norm(rec.matrix[:3, 3] - tip_true) * 1e3
             sig = np.sqrt(np.trace(rec.covariance[:3, :3])) * 1e3 if rec.covariance is not None else float("nan")
-            rms = rec.residuals.get("rms_m", rec.residuals.get("residual_rms_m"))
+            rms = rec.residuals.get("rms_distance_m")
             st.rows.append((f"{tool} tip", f"{np.linalg.norm(rec.matrix[:3, 3]) * 1e3:.2f} mm from the marker",
                             f"{err:.3f} mm", f"{sig:.3f} mm",
                             "1.09 mm RANSAC residual (scikit-surgery, real pointer data)" if tool == "Pointer" else ""))
             if rms is not None:
-                st.notes.append(f"{tool}: residual {rms * 1e3:.3f} mm.")
+                st.notes.append(f"{tool}: RMS distance of the pivot residuals {rms * 1e3:.3f} mm.")
 
 
 def _stage_phantom(run, ses, work, gt):

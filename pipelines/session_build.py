@@ -92,15 +92,14 @@ def _need(spec_path, doc, key, where):
 
 
 def mean_pose(T):
-    """Mean of rigid transforms (N, 4, 4): arithmetic mean translation and the chordal L2 mean
-    rotation (the nearest rotation to the mean matrix; Hartley et al., "Rotation averaging",
-    IJCV 103, 2013). Returns (T_mean (4, 4), max translation deviation m, max rotation deviation rad)."""
+    """Mean of rigid transforms (N, 4, 4): arithmetic mean translation and the quaternion mean
+    rotation (:func:`pipelines.geometry.average_quaternions`, Markley et al. 2007). Returns
+    (T_mean (4, 4), max translation deviation m, max rotation deviation rad)."""
     T = np.asarray(T, dtype=np.float64)
-    R = geometry.nearest_rotation(T[:, :3, :3].mean(axis=0))
-    t = T[:, :3, 3].mean(axis=0)
-    dt = float(np.linalg.norm(T[:, :3, 3] - t, axis=1).max())
-    cosang = (np.einsum("nij,ij->n", T[:, :3, :3], R) - 1.0) / 2.0
-    return geometry.make_transform(R, t), dt, float(np.arccos(np.clip(cosang, -1.0, 1.0)).max())
+    t, q = geometry.transform_to_pose(T)
+    T_mean = geometry.pose_to_transform(t.mean(axis=0), geometry.average_quaternions(q))
+    dt, dr = geometry.pose_error(T, T_mean)
+    return T_mean, float(dt.max()), float(dr.max())
 
 
 def _poses_at(track_path, frame_times, offset_s, max_gap_s):

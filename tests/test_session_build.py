@@ -44,11 +44,9 @@ def rig(tmp_path):
     write_tum(tmp_path / "Microscope.tum", t_tr, T_mic)
     # the drill is hidden for 0.2 s: the frames there get no drill pose
     hid = (t_tr > 100.9) & (t_tr < 101.1)
-    lines = [h for h in hid]
-    write_tum(tmp_path / "Drill_vis.tum", t_tr[~hid], T_drill[~hid])
-    body = [ln for ln in (tmp_path / "Drill_vis.tum").read_text().splitlines() if not ln.startswith("#")]
-    it = iter(body)
-    (tmp_path / "Drill.tum").write_text("\n".join("0 0 0 0 0 0 0 0" if ln else next(it) for ln in lines) + "\n")
+    write_tum(tmp_path / "Drill.tum", t_tr, T_drill)
+    rows = [ln for ln in (tmp_path / "Drill.tum").read_text().splitlines() if not ln.startswith("#")]
+    (tmp_path / "Drill.tum").write_text("".join("0 0 0 0 0 0 0 0\n" if h else ln + "\n" for ln, h in zip(rows, hid)))
     for name, T in (("X.yaml", X), ("M.yaml", M), ("T_left_right.yaml", T_lr)):
         write_transform_yaml(tmp_path / name, TransformRecord(matrix=T, parent="a", child="b"))
     K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])

@@ -58,17 +58,15 @@ class LabelAccuracy:
 
 
 def pose_errors(T_est, T_true, point=None):
-    """Translation (m), rotation (rad) and, for a point (3,) in the object frame, point
-    displacement (m) between two stacks of rigid transforms (N, 4, 4)."""
-    T_est, T_true = np.asarray(T_est, float), np.asarray(T_true, float)
-    dt = np.linalg.norm(T_est[:, :3, 3] - T_true[:, :3, 3], axis=1)
-    c = (np.einsum("nij,nij->n", T_est[:, :3, :3], T_true[:, :3, :3]) - 1.0) / 2.0
-    dr = np.arccos(np.clip(c, -1.0, 1.0))
-    dp = None
-    if point is not None:
-        p = np.asarray(point, float)
-        dp = np.linalg.norm((T_est[:, :3, :3] - T_true[:, :3, :3]) @ p + T_est[:, :3, 3] - T_true[:, :3, 3], axis=1)
-    return dt, dr, dp
+    """Translation (m) and rotation (rad) errors (:func:`pipelines.geometry.pose_error`) between
+    two stacks of rigid transforms (N, 4, 4) and, for a point (3,) in the object frame, its
+    displacement (m); None without a point."""
+    from .. import geometry
+    dt, dr = geometry.pose_error(T_est, T_true)
+    if point is None:
+        return dt, dr, None
+    p = np.append(np.asarray(point, float), 1.0)
+    return dt, dr, np.linalg.norm((np.asarray(T_est) @ p - np.asarray(T_true) @ p)[:, :3], axis=1)
 
 
 def evaluate_labels(h5_path, truth, session, camera="left", objects=None, compare_masks=True, backend="pyrender",
