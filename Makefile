@@ -46,6 +46,7 @@ demo: setup
 bench: setup
 	$(PY) bench/registration.py
 	$(PY) bench/calibration.py
+	$(PY) bench/startup.py
 	$(PY) bench/dataset.py
 	$(PY) bench/render.py
 	$(PY) bench/plugin_latency.py

@@ -1,20 +1,19 @@
 #!/usr/bin/env python3
 """Accuracy of the calibration methods on synthetic rigs with ground truth.
 
-Hand-eye (X = T_hand_cam): our Chou–Kamel, Daniilidis and robust pipeline (AX = XB), our Shah
-and refined AX = ZB, and OpenCV's calibrateHandEye (TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS) and
-calibrateRobotWorldHandEye (SHAH, LI), all on the same data. Each trial draws a new rig
-(pipelines.calibration.hand_eye.synthetic_rig: a camera on a hand viewing a fixed target, tilt up
-to 35°, random roll) and new noise on the eye poses (isotropic rotation σ_rot and translation σ_t,
-the hand poses exact); outliers are eye poses corrupted by 5–30° and 20–100 mm. Figures: rotation
-error (°) and translation error (mm) of X, median / 90th percentile over the trials; and our
-robust pipeline's empirical RMS error beside the first-order prediction from its covariance
-(sqrt of the mean trace of the rotation / translation block).
+Hand-eye: every method (ours: the maximum-likelihood default, Tsai, Park, Chou–Kamel, Daniilidis,
+Shah; OpenCV's calibrateHandEye TSAI, PARK, HORAUD, ANDREFF, DANIILIDIS and calibrateRobotWorldHandEye
+SHAH, LI) on a synthetic robot + tracker rig built like the real one
+(pipelines.calibration.hand_eye_synthetic.tracker_rig), beside the ML fit told the true noise
+model; the ML fit with 20 % gross outliers; and every method on the real recording
+../shared/data/handeye_lcsr_20230828 by the data README's marker residual, with run times.
 
 Pivot (tip offset): pivot_calibration's methods on simulated pivoting poses, tip error beside
-the prediction from its covariance.
+the prediction from its covariance; with 10 % outliers displaced 3 mm (300 poses, σ 0.1 mm), each
+method's tip error against least squares on the true inliers; and the residuals over the inliers
+and over all poses on the real recordings of ../shared/data.
 
-Prints Markdown. ``--quick`` runs a short version (10 trials, one noise level per table).
+Prints Markdown. ``--quick`` runs a short version (8 trials, one noise level).
 """
 
 import argparse
@@ -27,80 +26,45 @@ import numpy as np
 
 from pipelines import geometry
 from pipelines.calibration import hand_eye as he
+from pipelines.calibration.hand_eye_opencv import (CV_HAND_EYE, CV_ROBOT_WORLD, opencv_hand_eye,
+                                                   opencv_robot_world_hand_eye)
+from pipelines.calibration.hand_eye_synthetic import tracker_rig
 
-NOISE_LEVELS = ((0.05, 0.1), (0.2, 0.5), (0.5, 1.0))          # (σ_rot °, σ_t mm)
-OUTLIER_FRACTIONS = (0.0, 0.1, 0.2, 0.3)
+LEVELS_DEG = (0.02, 0.05, 0.1)           # tracker rotation σ per axis; tracker translation σ 0.1 mm per axis
 OURS = {
+    "ours ml (default)": he.hand_eye_ml,
+    "ours tsai": he.hand_eye_tsai,
+    "ours park": he.hand_eye_park,
     "ours chou-kamel": he.hand_eye_chou_kamel,
     "ours daniilidis": he.hand_eye_daniilidis,
-    "ours robust": he.hand_eye_robust,
-    "ours AX=ZB shah": he.robot_world_hand_eye_shah,
-    "ours AX=ZB refined": he.robot_world_hand_eye,
+    "ours shah (AX=ZB)": he.robot_world_hand_eye_shah,
 }
-OPENCV = {f"opencv {m.upper()}": (lambda H, E, m=m: he.opencv_hand_eye(H, E, m))
-          for m in ("tsai", "park", "horaud", "andreff", "daniilidis")}
-OPENCV.update({f"opencv {m.upper()} (AX=ZB)": (lambda H, E, m=m: he.opencv_robot_world_hand_eye(H, E, m))
-               for m in ("shah", "li")})
+OPENCV = {f"opencv {m.upper()}": (lambda H, E, m=m: opencv_hand_eye(H, E, m)) for m in CV_HAND_EYE}
+OPENCV.update({f"opencv {m.upper()} (AX=ZB)": (lambda H, E, m=m: opencv_robot_world_hand_eye(H, E, m))
+               for m in CV_ROBOT_WORLD})
+TOLD = "ml told the true noise"
 METHODS = {**OURS, **OPENCV}
 
 
 def hand_eye_trial(task):
-    """One trial: errors per method [rotation °, translation mm], and for our robust pipeline the
-    squared errors, the predicted variances (trace of each covariance block) and the NEES."""
-    n_poses, sigma_rot_deg, sigma_t_mm, fraction, geometry_seed, noise_seed = task
-    rig = he.synthetic_rig(n_poses, np.radians(sigma_rot_deg), sigma_t_mm * 1e-3, fraction, seed=geometry_seed,
-                           noise_seed=noise_seed)
-    errors, robust = {}, None
-    for name, fn in METHODS.items():
+    """One long-lever trial: X errors per method [rotation °, translation mm], and the ML fit's
+    (δ, covariance) for the NEES."""
+    n_poses, sigma_rot_deg, geometry_seed, noise_seed = task
+    rig = tracker_rig(n_poses, 0.1e-3, np.radians(sigma_rot_deg), seed=geometry_seed, noise_seed=noise_seed)
+    H, E = rig.T_base_hand, rig.T_cam_target
+    fns = {**METHODS, TOLD: lambda H, E: he.hand_eye_ml(H, E, measured="target_cam", noise=rig.noise_cov)}
+    errors, ml = {}, None
+    for name, fn in fns.items():
         try:
-            r = fn(rig.T_base_hand, rig.T_cam_target)
+            r = fn(H, E)
         except Exception:                                   # a failed solve counts as an infinite error
             errors[name] = (np.inf, np.inf)
             continue
         dt, dr = geometry.pose_error(r.X, rig.X)
         errors[name] = (np.degrees(dr), dt * 1e3)
-        if name == "ours robust":
-            d = geometry.pose_delta(r.X, rig.X)
-            robust = (dr ** 2, dt ** 2, np.trace(r.covariance[3:, 3:]), np.trace(r.covariance[:3, :3]),
-                      float(d @ np.linalg.solve(r.covariance, d)))
-    return errors, robust
-
-
-def run_hand_eye(pool, n_poses, trials, levels, fractions):
-    """{(fraction, level): (errors {method: (trials, 2)}, predicted RMS (rot, trans), empirical RMS, NEES/6)}.
-    The rig of trial k is the same at every level and fraction; the noise is drawn anew for each."""
-    tasks = [(n_poses, *lv, f, 1000 + k, 5000 + 1000 * (4 * li + fi) + k)
-             for fi, f in enumerate(fractions) for li, lv in enumerate(levels) for k in range(trials)]
-    out = list(pool.map(hand_eye_trial, tasks, chunksize=4))
-    results = {}
-    for b, (f, lv) in enumerate((f, lv) for f in fractions for lv in levels):
-        chunk = out[b * trials:(b + 1) * trials]
-        errs = {m: np.array([c[0][m] for c in chunk]) for m in METHODS}
-        rob = np.array([c[1] for c in chunk if c[1] is not None])
-        results[f, lv] = (errs, np.sqrt(rob[:, 2:4].mean(0)), np.sqrt(rob[:, 0:2].mean(0)), rob[:, 4].mean() / 6)
-    return results
-
-
-def covariance_trial(task):
-    sigma_rot_deg, sigma_t_mm, n_poses, noise_seed = task
-    rig = he.synthetic_rig(n_poses, np.radians(sigma_rot_deg), sigma_t_mm * 1e-3, 0.0, seed=7, noise_seed=noise_seed)
-    r = he.hand_eye_robust(rig.T_base_hand, rig.T_cam_target)
-    return geometry.pose_delta(r.X, rig.X), r.covariance
-
-
-def covariance_check(pool, n_poses, trials, levels):
-    """{level: (RMS ratio rot, RMS ratio trans, NEES/6)} on one fixed rig over ``trials`` noise draws:
-    empirical RMS error of X / sqrt(trace of the mean reported covariance block)."""
-    out = {}
-    for li, lv in enumerate(levels):
-        res = list(pool.map(covariance_trial, [(*lv, n_poses, 90000 + 1000 * li + k) for k in range(trials)],
-                            chunksize=8))
-        d, C = np.array([o[0] for o in res]), np.array([o[1] for o in res])
-        emp, rep = d.T @ d / len(d), C.mean(0)
-        nees = np.mean([x @ np.linalg.solve(c, x) for x, c in zip(d, C)]) / 6
-        out[lv] = (np.sqrt(np.trace(emp[3:, 3:]) / np.trace(rep[3:, 3:])),
-                   np.sqrt(np.trace(emp[:3, :3]) / np.trace(rep[:3, :3])), nees)
-    return out
+        if name == "ours ml (default)":
+            ml = (geometry.pose_delta(r.X, rig.X), r.covariance, r.measured)
+    return errors, ml
 
 
 def cell(a):
@@ -109,80 +73,118 @@ def cell(a):
     return f"{fmt(med)} / {fmt(p90)}"
 
 
-def score(med, lv):
-    """Rotation and translation median errors in units of the noise, summed (to name a best method)."""
-    return med[0] / lv[0] + med[1] / lv[1]
+def rms(a):
+    return np.sqrt(np.mean(np.square(a), axis=0))
 
 
 def hand_eye_section(pool, args):
-    levels = NOISE_LEVELS[1:2] if args.quick else NOISE_LEVELS
-    fractions = (0.0, 0.2) if args.quick else OUTLIER_FRACTIONS
-    print(f"## Hand-eye: error of X = T_hand_cam, median / p90 over {args.trials} trials, "
+    levels = LEVELS_DEG[1:2] if args.quick else LEVELS_DEG
+    print(f"## Hand-eye on a long-lever robot + tracker rig: error of X = T_EE_marker, {args.trials} trials, "
           f"{args.poses} poses per rig\n")
-    results = run_hand_eye(pool, args.poses, args.trials, levels, fractions)
-    for f in fractions:
-        print(f"### {f * 100:.0f} % outlier poses\n")
-        print("| method | " + " | ".join(f"rot ° (σ {r}°, {t} mm) | trans mm (σ {r}°, {t} mm)"
-                                        for r, t in levels) + " |")
-        print("|---|" + "---:|" * (2 * len(levels)))
-        for m in METHODS:
-            cells = []
-            for lv in levels:
-                e = results[f, lv][0][m]
-                cells += [cell(e[:, 0]), cell(e[:, 1])]
-            print(f"| {m} | " + " | ".join(cells) + " |")
-        print()
-
-    cov_trials = 4 * args.trials
-    cov = covariance_check(pool, args.poses, cov_trials, levels)
-    print("### Robust pipeline: empirical error vs the first-order prediction from its covariance\n")
-    print(f"Fixed rig (seed 7, {args.poses} poses), {cov_trials} noise draws per level: empirical RMS error of X "
-          "over sqrt(trace) of the mean reported covariance block (1 = prediction right), and the mean NEES "
-          "δᵀ C⁻¹ δ / 6 (δ = pose_delta(X, X_true)); 2σ sampling error of the NEES figure about "
-          f"±{200 * np.sqrt(2 / (6 * cov_trials)):.0f} %, of an RMS ratio about "
-          f"±{100 * np.sqrt(2 / (3 * cov_trials)):.0f} % or more.\n")
-    print("| σ_rot ° | σ_t mm | rot RMS / predicted | trans RMS / predicted | NEES / 6 |")
-    print("|---:|---:|---:|---:|---:|")
+    print("`tracker_rig`: a marker 8–12 cm from the end effector, seen from 1.0–1.4 m; the end effector moves "
+          "±5 cm and rotates up to 25°, 20° and 2° (one axis barely); noise per axis on the tracker's "
+          "T_tracker_marker (0.1 mm and σ_rot, tracker frame) and on the robot (0.05 mm, 0.01°). A new rig and new "
+          "noise per trial (fixed seeds). Cells: median / p90 of the rotation (°) and translation (mm) error.\n")
+    tasks = [(args.poses, lv, 1000 + k, 5000 + 1000 * li + k) for li, lv in enumerate(levels) for k in range(args.trials)]
+    out = list(pool.map(hand_eye_trial, tasks, chunksize=2))
+    names = [*METHODS, TOLD]
+    print("| method | " + " | ".join(f"rot ° (σ_rot {lv}°) | trans mm (σ_rot {lv}°)" for lv in levels) + " |")
+    print("|---|" + "---:|" * (2 * len(levels)))
+    errs = {}
+    for li, lv in enumerate(levels):
+        chunk = out[li * args.trials:(li + 1) * args.trials]
+        errs[lv] = {m: np.array([c[0][m] for c in chunk]) for m in names}
+        errs[lv]["_ml"] = [c[1] for c in chunk]
+    for m in names:
+        print(f"| {m} | " + " | ".join(f"{cell(errs[lv][m][:, 0])} | {cell(errs[lv][m][:, 1])}" for lv in levels) + " |")
+    print("\n### Targets (RMS error over the trials)\n")
     for lv in levels:
-        print(f"| {lv[0]} | {lv[1]} | {cov[lv][0]:.3f} | {cov[lv][1]:.3f} | {cov[lv][2]:.3f} |")
+        e = errs[lv]
+        ml, told = rms(e["ours ml (default)"]), rms(e[TOLD])
+        best = {k: min(OPENCV, key=lambda m: rms(e[m])[k]) for k in (0, 1)}
+        cv = np.array([rms(e[best[0]])[0], rms(e[best[1]])[1]])
+        d = np.array([x[0] for x in e["_ml"] if x is not None])
+        C = np.array([x[1] for x in e["_ml"] if x is not None])
+        nees = np.mean([x @ np.linalg.solve(c, x) for x, c in zip(d, C)]) / 6
+        frames = sum(x[2] == "target_cam" for x in e["_ml"] if x is not None)
+        print(f"- σ_rot {lv}°: ml {ml[0]:.5f}° / {ml[1]:.4f} mm; best OpenCV {cv[0]:.5f}° ({best[0]}) / {cv[1]:.4f} mm "
+              f"({best[1]}): {'met' if np.all(ml <= cv) else 'NOT met'} (ratio {ml[0] / cv[0]:.3f}, "
+              f"{ml[1] / cv[1]:.3f}); told the true noise {told[0]:.5f}° / {told[1]:.4f} mm: within 10 % "
+              f"{'met' if np.all(ml <= 1.1 * told) else 'NOT met'} (ratio {ml[0] / told[0]:.3f}, {ml[1] / told[1]:.3f}); "
+              f"NEES/6 {nees:.3f} (the robot noise is not in the model); frame T_tracker_marker chosen in "
+              f"{frames} of {len(d)} trials")
     print()
-    print(f"Random rigs (the trials above): RMS error over all trials beside the prediction (sqrt of the mean "
-          f"trace); a few poorly conditioned rigs dominate both, so the ratio is noisy at {args.trials} trials.\n")
-    print("| outliers | σ_rot ° | σ_t mm | rot RMS ° | predicted ° | ratio | trans RMS mm | predicted mm | ratio "
-          "| NEES/6 |")
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for f in fractions:
-        for lv in levels:
-            _, pred, emp, nees = results[f, lv]
-            print(f"| {f * 100:.0f} % | {lv[0]} | {lv[1]} | {np.degrees(emp[0]):.4f} | {np.degrees(pred[0]):.4f} | "
-                  f"{emp[0] / pred[0]:.3f} | {emp[1] * 1e3:.4f} | {pred[1] * 1e3:.4f} | {emp[1] / pred[1]:.3f} | "
-                  f"{nees:.3f} |")
+    hand_eye_outliers(args)
+    hand_eye_real()
+
+
+def hand_eye_outliers(args):
+    """The ML fit with 20 % gross outliers (5–30°, 20–100 mm) against the outlier-free fit."""
+    trials = max(args.trials // 2, 4)
+    rows = {"huber": [], "cauchy": []}
+    for k in range(trials):
+        a = tracker_rig(args.poses, seed=3000 + k, noise_seed=4000 + k)
+        b = tracker_rig(args.poses, outlier_fraction=0.2, seed=3000 + k, noise_seed=4000 + k)
+        for loss in rows:
+            ra, rb = (he.hand_eye_ml(r.T_base_hand, r.T_cam_target, loss=loss) for r in (a, b))
+            ea, eb = (np.array(geometry.pose_error(r.X, rig.X)) for r, rig in ((ra, a), (rb, b)))
+            caught = len(set(rb.downweighted) & set(np.flatnonzero(b.outliers))) / b.outliers.sum()
+            rows[loss].append((*ea, *eb, caught, len(set(rb.downweighted) - set(np.flatnonzero(b.outliers)))))
+    print(f"## Hand-eye with 20 % outlier poses (tracker rig, σ_rot 0.05°, {trials} trials)\n")
+    print("| loss | RMS error clean rot ° / trans mm | with outliers | ratio | outliers down-weighted | clean poses "
+          "down-weighted |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for loss, r in rows.items():
+        r = np.array(r)
+        c, o = rms(r[:, :2]), rms(r[:, 2:4])
+        print(f"| {loss} | {np.degrees(c[1]):.4f} / {c[0] * 1e3:.4f} | {np.degrees(o[1]):.4f} / {o[0] * 1e3:.4f} | "
+              f"{o[1] / c[1]:.2f} / {o[0] / c[0]:.2f} | {100 * r[:, 4].mean():.0f} % | {r[:, 5].mean():.1f} per rig |")
     print()
 
-    print("### Targets\n")
-    for lv in levels:
-        errs = results[0.0, lv][0]
-        med = {m: np.median(e, axis=0) for m, e in errs.items()}
-        p90 = {m: np.percentile(e, 90, axis=0) for m, e in errs.items()}
-        best_ours = min(OURS, key=lambda m: score(med[m], lv))
-        cv_med = np.min([med[m] for m in OPENCV], axis=0)       # best OpenCV figure of each kind
-        cv_p90 = np.min([p90[m] for m in OPENCV], axis=0)
-        ok = bool(np.all(med[best_ours] <= cv_med))
-        print(f"- σ {lv[0]}°, {lv[1]} mm, no outliers: best ours `{best_ours}` median {med[best_ours][0]:.4f}° / "
-              f"{med[best_ours][1]:.4f} mm vs the best OpenCV median of each kind {cv_med[0]:.4f}° / "
-              f"{cv_med[1]:.4f} mm: {'met' if ok else 'NOT met'}; p90 {p90[best_ours][0]:.4f}° / "
-              f"{p90[best_ours][1]:.4f} mm vs {cv_p90[0]:.4f}° / {cv_p90[1]:.4f} mm "
-              f"({'also' if np.all(p90[best_ours] <= cv_p90) else 'not'} ≤)")
-        rr, rt, _ = cov[lv]
-        within = abs(rr - 1) <= 0.10 and abs(rt - 1) <= 0.10
-        print(f"  - robust error within 10 % of its first-order prediction (fixed rig): "
-              f"{'met' if within else 'NOT met'} (ratios {rr:.3f} rot, {rt:.3f} trans)")
-        if 0.2 in fractions:
-            r = (np.median(results[0.2, lv][0]["ours robust"], axis=0)
-                 / np.median(results[0.0, lv][0]["ours robust"], axis=0))
-            print(f"  - 20 % outliers: robust median error {r[0]:.2f}× (rot), {r[1]:.2f}× (trans) its outlier-free "
-                  f"error: {'met' if np.all(r <= 2) else 'NOT met'} (target ≤ 2×)")
-    print()
+
+def marker_residual(A, M, X):
+    """The data README's marker residual (mm) and rotation RMS (°): Z̄ = mean of A_i X M_i⁻¹, predicted
+    T_tracker_marker_i = Z̄⁻¹ A_i X."""
+    Zbar = he.fit_z(A, geometry.invert_transform(M), X)
+    pred = geometry.invert_transform(Zbar) @ A @ X
+    d = np.linalg.norm(pred[:, :3, 3] - M[:, :3, 3], axis=1)
+    ang = geometry.rotation_angle(pred[:, :3, :3] @ np.swapaxes(M[:, :3, :3], 1, 2))
+    return 1e3 * np.sqrt(np.mean(d ** 2)), np.degrees(np.sqrt(np.mean(ang ** 2)))
+
+
+def hand_eye_real():
+    """Every method on ../shared/data/handeye_lcsr_20230828 by the marker residual, with run times; the
+    default's run time on 1001 pairs (the recording twice)."""
+    from pathlib import Path
+
+    from pipelines.io import read_tum
+    d = Path(__file__).resolve().parents[2] / "shared" / "data" / "handeye_lcsr_20230828"
+    if not d.is_dir():
+        print(f"## Hand-eye on a real recording\n\n({d} not found)\n")
+        return
+    A, M = read_tum(d / "hand.tum").T, read_tum(d / "tracker_marker.tum").T
+    E = geometry.invert_transform(M)
+    print(f"## Hand-eye on a real robot + Atracsys recording (handeye_lcsr_20230828, {len(A)} pairs)\n")
+    print("Marker residual as the data README defines it (Z̄ = mean of A_i X T_tracker_marker_i⁻¹; RMS over all pairs "
+          "of the predicted against the measured marker position).\n")
+    print("| method | marker residual mm | rotation RMS ° | s |")
+    print("|---|---:|---:|---:|")
+    figs = {}
+    for name, fn in METHODS.items():
+        t0 = time.perf_counter()
+        r = fn(A, E)
+        s = time.perf_counter() - t0
+        figs[name] = marker_residual(A, M, r.X)
+        print(f"| {name} | {figs[name][0]:.4f} | {figs[name][1]:.4f} | {s:.2f} |")
+    best = min(OPENCV, key=lambda m: figs[m][0])
+    ours = figs["ours ml (default)"][0]
+    A2, E2 = np.concatenate([A, A]), np.concatenate([E, E])
+    t0 = time.perf_counter()
+    he.hand_eye_ml(A2, E2)
+    t2 = time.perf_counter() - t0
+    print(f"\n- default {ours:.4f} mm vs best OpenCV {figs[best][0]:.4f} mm ({best}): "
+          f"{100 * (1 - ours / figs[best][0]):+.1f} %; target ≤ 1.92 mm: {'met' if ours <= 1.92 else 'NOT met'}")
+    print(f"- default on 1002 pairs (the recording twice): {t2:.2f} s (target ≤ 5 s)\n")
 
 
 # --------------------------------------------------------------------------- pivot
@@ -213,21 +215,104 @@ def pivot_section(args):
             rms, p = np.sqrt(np.mean(e ** 2)), np.sqrt(np.mean(pred)) * 1e3
             print(f"| {s} | {method} | {cell(e)} | {rms:.4f} | {p:.4f} | {rms / p:.3f} |")
     print()
+    pivot_outlier_section(args, pivot_calibration)
+    pivot_real_section(pivot_calibration)
+
+
+def pivot_outlier_case(seed, n=300, sigma_mm=0.1, fraction=0.1, displacement_mm=3.0):
+    """Pivoting poses (±25°, ±25°, ±90°) with σ per axis on the tool position; a fraction displaced by
+    ``displacement_mm`` in a random direction. Returns (T, true tip, clean mask)."""
+    rng = np.random.default_rng(seed)
+    tip, pivot = np.array([0.01, -0.005, 0.15]), np.array([0.1, 0.2, 1.0])
+    R = geometry.so3_exp(rng.uniform(-1, 1, (n, 3)) * np.radians([25, 25, 90]))
+    t = pivot - np.einsum("nij,j->ni", R, tip) + rng.normal(0, sigma_mm * 1e-3, (n, 3))
+    bad = rng.choice(n, int(round(fraction * n)), replace=False)
+    u = rng.normal(size=(len(bad), 3))
+    t[bad] += displacement_mm * 1e-3 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    clean = np.ones(n, bool)
+    clean[bad] = False
+    return geometry.make_transform(R, t), tip, clean
+
+
+def pivot_outlier_section(args, pivot_calibration):
+    """Tip error with 10 % outliers displaced 3 mm (300 poses, σ 0.1 mm per axis) against least squares on
+    the true inliers; and the fraction of clean poses each method keeps."""
+    trials = args.trials
+    runs = {"robust (default, no threshold)": dict(method="robust"), "ransac (default 4 mm)": dict(method="ransac"),
+            "ransac 1 mm": dict(method="ransac", threshold_mm=1.0), "algebraic (all poses)": dict(method="algebraic")}
+    errs = {name: [] for name in [*runs, "least squares on the true inliers"]}
+    kept, rejected = {name: [] for name in runs}, {name: [] for name in runs}
+    for k in range(trials):
+        T, tip, clean = pivot_outlier_case(9500 + k)
+        for name, kw in runs.items():
+            res = pivot_calibration(T, **kw)
+            errs[name].append(np.linalg.norm(res.tip_offset - tip))
+            kept[name].append(res.inliers[clean].mean())
+            rejected[name].append(1 - res.inliers[~clean].mean())
+        errs["least squares on the true inliers"].append(
+            np.linalg.norm(pivot_calibration(T[clean], "algebraic").tip_offset - tip))
+    ref = np.sqrt(np.mean(np.square(errs["least squares on the true inliers"])))
+    print(f"## Pivot with outliers: 300 poses (±25°, ±25°, ±90°), σ 0.1 mm per axis, 10 % of them displaced "
+          f"3 mm, {trials} trials\n")
+    print("| method | tip error median / p90 mm | RMS mm | RMS / inlier-only LSQ | clean poses kept | outliers "
+          "rejected |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, e in errs.items():
+        e = np.array(e)
+        rms = np.sqrt(np.mean(e ** 2))
+        extra = (f"{100 * np.mean(kept[name]):.1f} % | {100 * np.mean(rejected[name]):.1f} %" if name in runs
+                 else "— | —")
+        print(f"| {name} | {cell(e * 1e3)} | {rms * 1e3:.4f} | {rms / ref:.3f} | {extra} |")
+    robust, lsq = np.array(errs["robust (default, no threshold)"]), np.array(errs["least squares on the true inliers"])
+    r = np.sqrt(np.mean(robust ** 2)) / ref
+    print(f"\n- target: default tip error ≤ 1.5× the inlier-only least squares: {'met' if r <= 1.5 else 'NOT met'} "
+          f"(RMS ratio {r:.3f}; per trial: median {np.median(robust / lsq):.2f}×, worst {np.max(robust / lsq):.2f}×, "
+          f"{np.mean(robust / lsq <= 1.5) * 100:.0f} % of trials ≤ 1.5×)\n")
+
+
+def pivot_real_section(pivot_calibration):
+    """The real recordings of ../shared/data: residuals over the inliers and over all poses (mm)."""
+    from pathlib import Path
+
+    from pipelines.calibration.pivot import read_pivot_poses
+    data = Path(__file__).resolve().parents[2] / "shared" / "data"
+    files = {"pivot_sksurgery (57 poses)": data / "pivot_sksurgery" / "poses.tum",
+             "pivot_lcsr_20230824 (1001 poses)": data / "pivot_lcsr_20230824" / "pivot.tum"}
+    files = {k: v for k, v in files.items() if v.is_file()}
+    if not files:
+        print(f"## Pivot on real recordings\n\n(none found under {data})\n")
+        return
+    print("## Pivot on real recordings: residual RMS per coordinate (mm) over the inliers and over all poses\n")
+    print("| recording | method | inliers | RMS/coord inliers | RMS/coord all poses | max distance inliers "
+          "| threshold mm | ms |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    for name, path in files.items():
+        T = read_pivot_poses(path).T
+        for label, kw in (("robust (default)", {}), ("ransac 4 mm", dict(method="ransac")),
+                          ("ransac 1 mm", dict(method="ransac", threshold_mm=1.0)),
+                          ("algebraic", dict(method="algebraic"))):
+            t0 = time.perf_counter()
+            res = pivot_calibration(T, **kw)
+            ms = (time.perf_counter() - t0) * 1e3
+            thr = res.settings.get("threshold_m")
+            print(f"| {name} | {label} | {res.n_inliers} / {res.n_poses} | {res.rms_coord_inliers * 1e3:.4f} | "
+                  f"{res.rms_coord_all * 1e3:.4f} | {res.max_distance_inliers * 1e3:.3f} | "
+                  f"{'—' if thr is None else f'{thr * 1e3:.3f}'} | {ms:.1f} |")
+    print("\nReferences (data README): scikit-surgerycalibration RANSAC 1.0903 mm over 46 of 57 poses; least "
+          "squares on the Atracsys recording 0.2203 mm.\n")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes (default 2)")
     ap.add_argument("--trials", type=int, default=None, help="trials per configuration (default 50, quick 10)")
-    ap.add_argument("--poses", type=int, default=20, help="poses per hand-eye rig (default 20)")
-    ap.add_argument("--quick", action="store_true", help="short run: 10 trials, one noise level, 0 and 20 % outliers")
+    ap.add_argument("--poses", type=int, default=150, help="poses per hand-eye rig (default 150)")
+    ap.add_argument("--quick", action="store_true", help="short run: 8 trials, one noise level")
     args = ap.parse_args(argv)
-    args.trials = args.trials or (10 if args.quick else 50)
+    args.trials = args.trials or (8 if args.quick else 30)
     t0 = time.perf_counter()
     print(f"# Calibration accuracy (python {platform.python_version()}, numpy {np.__version__}"
           f"{', quick run' if args.quick else ''})\n")
-    print("Synthetic rigs with ground truth; noise on the eye (camera) poses only, isotropic, in the "
-          "geometry.perturb convention; a new rig and new noise per trial (fixed seeds).\n")
     with ProcessPoolExecutor(args.jobs) as pool:
         hand_eye_section(pool, args)
     pivot_section(args)

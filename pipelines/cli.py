@@ -6,8 +6,6 @@ import sys
 import warnings
 from pathlib import Path
 
-import numpy as np
-
 from . import __version__
 from .errors import AmbfppError
 
@@ -74,26 +72,32 @@ def _calibrate_pivot(args):
         print(f"skipped {poses.n_skipped} line(s) that are not valid poses:")
         for line, reason in poses.skipped[:10]:
             print(f"  {args.poses}:{line}: {reason}")
-    res = pivot_calibration(poses.T, method=args.method, threshold_mm=args.threshold_mm, seed=args.seed)
+    res = pivot_calibration(poses.T, method=args.method, threshold_mm=args.threshold_mm, seed=args.seed,
+                            inlier_quantile=args.inlier_quantile)
     path = write_transform_yaml(args.output, res.to_record(tool_frame=args.tool_frame, skipped_lines=poses.n_skipped))
     print(res.summary())
     print(f"wrote {path}")
+    for w in res.warnings:
+        print(f"warning: {args.poses}: {w}", file=sys.stderr)
 
 
 def _calibrate_hand_eye(args):
-    from .calibration.hand_eye import calibrate_hand_eye_files
+    from .calibration.hand_eye_files import calibrate_hand_eye_files
     run = calibrate_hand_eye_files(args.hand, args.eye, args.output, method=args.method, model=args.model,
                                    tolerance_s=args.tolerance_s, z_out_path=args.z_output, invert_eye=args.invert_eye,
-                                   frames=(args.parent, args.child), z_frames=(args.z_parent, args.z_child),
-                                   seed=args.seed)
+                                   invert_hand=args.invert_hand, frames=(args.parent, args.child),
+                                   z_frames=(args.z_parent, args.z_child), seed=args.seed, loss=args.loss,
+                                   measured=args.measured, compare=args.compare)
     print(run.summary())
 
 
 def _camera_options(args):
     from .camera.calibrate import CalibrationOptions
+    k = args.k_coefficients
     return CalibrationOptions(fix_principal_point=args.fix_principal_point, fix_aspect=args.fix_aspect,
                               model=args.model, optimize_target=args.optimize_target, reject_k=args.reject_k,
-                              refine_intrinsics=getattr(args, "refine_intrinsics", False),
+                              k_coefficients=k if k == "auto" else int(k), tangential=not args.no_tangential,
+                              detector=args.detector, refine_intrinsics=getattr(args, "refine_intrinsics", False),
                               rectify_alpha=getattr(args, "alpha", -1.0))
 
 
@@ -126,6 +130,7 @@ def _analyze_chain(args):
 
 
 def _video_deinterlace(args):
+    import numpy as np
     from .video.deinterlace import deinterlace_video
     run = deinterlace_video(args.source, args.out, keep=args.keep, split=args.split_fields, detect_only=args.detect_only,
                             topic=args.topic, fps=args.fps, top_first=not args.bottom_first, threshold=args.threshold,
@@ -287,24 +292,41 @@ def build_parser():
     csub = _group(sub, "calibrate", "pivot, hand-eye and camera calibration")
     piv = csub.add_parser("pivot", help="tool tip from poses pivoting about a fixed point")
     piv.add_argument("poses", help="TUM file of T_tracker_tool (lines that are not valid poses are skipped)")
-    piv.add_argument("--method", choices=["algebraic", "sphere", "ransac"], default="algebraic")
-    piv.add_argument("--threshold-mm", type=float, default=None, help="RANSAC inlier distance (default 4 mm)")
-    piv.add_argument("--seed", type=int, default=0, help="RANSAC seed (default 0)")
+    piv.add_argument("--method", choices=["robust", "algebraic", "sphere", "ransac"], default="robust",
+                     help="robust (default: outliers beyond k·σ̂, the noise σ̂ estimated from the poses), algebraic "
+                          "(least squares), sphere, ransac (fixed threshold)")
+    piv.add_argument("--threshold-mm", type=float, default=None,
+                     help="fixed inlier distance, mm: overrides the robust method's k·σ̂; RANSAC's (default 4 mm)")
+    piv.add_argument("--inlier-quantile", type=float, default=0.975,
+                     help="robust: χ²₃ probability that sets k (default 0.975, k = 3.06: 2.5 %% of clean poses fall "
+                          "out)")
+    piv.add_argument("--seed", type=int, default=0, help="seed of the robust / RANSAC minimal samples (default 0)")
     piv.add_argument("--tool-frame", default="tool", help="name of the tool frame (default: tool)")
     piv.add_argument("-o", "--output", required=True, help="transform YAML T_tool_tip to write")
     piv.set_defaults(func=_calibrate_pivot)
 
-    from .calibration.hand_eye import HAND_EYE_METHODS, ROBOT_WORLD_METHODS
+    from .calibration.hand_eye_files import HAND_EYE_METHODS, ROBOT_WORLD_METHODS
     he = csub.add_parser("hand-eye", help="hand-eye AX=XB (X = T_hand_cam) or robot-world AX=ZB")
-    he.add_argument("hand", help="TUM of T_base_hand (e.g. the camera marker in the tracker)")
-    he.add_argument("eye", help="TUM of T_cam_target (the board in the camera, e.g. by PnP)")
-    he.add_argument("--model", choices=["axxb", "axzb"], default="axxb", help="axxb (default) or axzb (also Z)")
-    he.add_argument("--method", choices=list(HAND_EYE_METHODS + ROBOT_WORLD_METHODS), default=None,
-                    help="axxb: robust (default), chou-kamel, daniilidis, opencv-*; axzb: refined (default), shah, "
+    he.add_argument("hand", help="TUM of T_base_hand (robot T_base_EE, or the camera marker in the tracker)")
+    he.add_argument("eye", help="TUM of T_cam_target (the board in the camera, e.g. by PnP); with --invert-eye "
+                                "T_target_cam (e.g. the tracker's T_tracker_marker)")
+    he.add_argument("--model", choices=["axxb", "axzb"], default="axxb", help="axxb (default: writes X) or axzb "
+                    "(also writes Z)")
+    he.add_argument("--method", choices=list(dict.fromkeys(HAND_EYE_METHODS + ROBOT_WORLD_METHODS)), default=None,
+                    help="ml (default: maximum likelihood with estimated noise, robust loss); axxb: tsai, park, "
+                         "chou-kamel, daniilidis, opencv-{tsai,park,horaud,andreff,daniilidis}; axzb: shah, "
                          "opencv-shah, opencv-li")
+    he.add_argument("--loss", choices=["huber", "cauchy", "linear"], default="huber",
+                    help="ml's robust loss on each pose's Mahalanobis distance (default huber)")
+    he.add_argument("--measured", choices=["auto", "cam_target", "target_cam"], default="auto",
+                    help="frame of what the eye sensor measured, where residuals live: cam_target (a camera sees "
+                         "a board), target_cam (a tracker sees a marker); auto (default) picks the better fit")
+    he.add_argument("--compare", action="store_true", help="also run every other method, OpenCV's included, and "
+                    "list their residuals over all poses in the same frame")
     he.add_argument("--tolerance-s", type=float, default=0.005, help="largest stamp difference of a pair (default 5 ms)")
     he.add_argument("--invert-eye", action="store_true", help="EYE holds T_target_cam (invert it)")
-    he.add_argument("--seed", type=int, default=0, help="seed of the robust method's sampling")
+    he.add_argument("--invert-hand", action="store_true", help="HAND holds T_hand_base (invert it)")
+    he.add_argument("--seed", type=int, default=0, help="seed of ml's random subset starts (default 0)")
     he.add_argument("--parent", default="hand", help="frame names written for X (default hand → cam)")
     he.add_argument("--child", default="cam")
     he.add_argument("--z-parent", default="base", help="frame names written for Z (default base → target)")
@@ -318,6 +340,13 @@ def build_parser():
         p.add_argument("--fix-principal-point", action="store_true", help="keep cx, cy at the image centre")
         p.add_argument("--fix-aspect", action="store_true", help="keep fx / fy fixed (1)")
         p.add_argument("--model", choices=["plumb_bob", "rational"], default="plumb_bob", help="distortion model")
+        p.add_argument("--k-coefficients", default="auto", choices=["auto", *map(str, range(7))],
+                       help="radial coefficients estimated (0-3 plumb_bob, 0-6 rational; the rest held at 0); "
+                       "auto (default): the fewest whose held-out reprojection error is as good (cross-validation)")
+        p.add_argument("--no-tangential", action="store_true", help="hold p1 = p2 = 0 (CALIB_ZERO_TANGENT_DIST)")
+        p.add_argument("--detector", choices=["classic", "sb", "auto"], help="chessboard corners: classic "
+                       "(findChessboardCorners + cornerSubPix), sb (findChessboardCornersSB), auto (both, keep the "
+                       "lower held-out error); default: the board YAML's")
         p.add_argument("--optimize-target", action="store_true", help="also optimise the board geometry "
                        "(cv2.calibrateCameraRO)")
         p.add_argument("--reject-k", type=float, help="reject views whose RMS exceeds K × the median, recalibrate")

@@ -220,17 +220,17 @@ def _stage_pivots(run, work, gt):
         for tool, key in (("Pointer", "pointer_tip"), ("Drill", "drill_tip_marker")):
             out = work / "calib" / f"{tool.lower()}_tip.yaml"
             run.cli(st, "calibrate", "pivot", work / "tracker" / f"pivot_{tool.lower()}" / f"{tool}.tum",
-                    "--method", "ransac", "--threshold-mm", "1", "-o", out, "--tool-frame", f"{tool.lower()}_marker")
+                    "-o", out, "--tool-frame", f"{tool.lower()}_marker")
             rec = read_transform_yaml(out)
             tip_true = np.array(gt[key], float)
             err = np.linalg.norm(rec.matrix[:3, 3] - tip_true) * 1e3
             sig = np.sqrt(np.trace(rec.covariance[:3, :3])) * 1e3 if rec.covariance is not None else float("nan")
-            rms = rec.residuals.get("rms_distance_m")
+            rms = rec.residuals.get("inliers_rms_distance_m")
             st.rows.append((f"{tool} tip", f"{np.linalg.norm(rec.matrix[:3, 3]) * 1e3:.2f} mm from the marker",
                             f"{err:.3f} mm", f"{sig:.3f} mm",
-                            "1.09 mm RANSAC residual (scikit-surgery, real pointer data)" if tool == "Pointer" else ""))
+                            "1.09 mm residual of scikit-surgery's RANSAC (real pointer data)" if tool == "Pointer" else ""))
             if rms is not None:
-                st.notes.append(f"{tool}: RMS distance of the pivot residuals {rms * 1e3:.3f} mm.")
+                st.notes.append(f"{tool}: RMS distance of the pivot residuals over the inlier poses {rms * 1e3:.3f} mm.")
 
 
 def _stage_phantom(run, ses, work, gt):

@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from . import geometry
 from .errors import FileFormatError, GeometryError
@@ -299,6 +298,7 @@ def write_transform_yaml(path, record):
     if record.covariance is not None:
         doc["covariance"] = np.asarray(record.covariance, dtype=np.float64).reshape(6, 6).tolist()
     doc.update(_plain(record.extra))
+    import yaml
     return atomic_write(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120))
 
 
@@ -306,6 +306,7 @@ def read_yaml_mapping(path, what):
     """Load a YAML file that must hold one mapping; ``what`` says what the mapping should
     contain, for the error. Unreadable files, invalid YAML (with its line) and non-mappings
     raise FileFormatError naming the file."""
+    import yaml
     try:
         doc = yaml.safe_load(Path(path).read_text())
     except OSError as e:
@@ -465,6 +466,7 @@ def write_camera_yaml(path, model):
            "camera_matrix": mat(model.K, 3, 3), "distortion_model": model.distortion_model,
            "distortion_coefficients": mat(model.dist, 1, model.dist.size),
            "rectification_matrix": mat(model.R, 3, 3), "projection_matrix": mat(model.P, 3, 4)}
+    import yaml
     return atomic_write(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=120))
 
 

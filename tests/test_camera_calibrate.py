@@ -30,6 +30,8 @@ CHESS = Board("chessboard", 9, 6, 0.01)
 CHARUCO = Board("charuco", 8, 6, 0.012, 0.009, "DICT_5X5_100")
 POSES = dict(distance=(0.14, 0.24), centre_range=(0.1, 0.9), min_tilt_deg=10, max_tilt_deg=50)
 RENDER = dict(blur_px=0.8, noise_sigma=2.0)
+#: OpenCV's defaults (all of k1, k2, k3 estimated, flags 0); our default chooses the radial terms
+OPENCV = CalibrationOptions(k_coefficients=3)
 
 
 @pytest.fixture(scope="module")
@@ -105,11 +107,19 @@ def test_plain_opencv_on_the_same_detections_is_no_better(stereo):
     obj = [d.object_points.astype(np.float32) for d in det.found]
     img = [d.corners.astype(np.float32) for d in det.found]
     rms_cv, K_cv, dist_cv, _, _ = cv2.calibrateCamera(obj, img, SIZE, None, None)
-    ours = calibrate_mono(det)
-    assert ours.rms == pytest.approx(rms_cv, rel=1e-6)          # defaults = plain OpenCV
-    assert np.allclose(ours.camera.K, K_cv, rtol=1e-6)
-    for options in (CalibrationOptions(model="rational"), CalibrationOptions(reject_k=2.0)):
+    ours = calibrate_mono(det, OPENCV)
+    assert ours.rms == pytest.approx(rms_cv, rel=1e-6)          # OpenCV's options = plain OpenCV
+    assert np.allclose(ours.camera.K, K_cv, rtol=1e-6) and np.allclose(ours.camera.dist, dist_cv.ravel(), rtol=1e-5)
+    assert ours.model_selection is None and ours.k_coefficients == 3
+    for options in (CalibrationOptions(model="rational", k_coefficients=6), CalibrationOptions(k_coefficients=3, reject_k=2.0)):
         assert calibrate_mono(det, options).rms <= rms_cv + 1e-9
+    # the default chooses k1, k2 (the truth has k3 = 0): a fit as good as OpenCV's to 1 %, and
+    # our σ agree with OpenCV's here, where the problem is well conditioned
+    auto = res.left
+    assert auto.k_coefficients == 2 and auto.camera.dist[4] == 0.0 and auto.rms < 1.01 * rms_cv
+    assert auto.std_intrinsics["k3"] == 0.0 and auto.std_intrinsics_opencv["k3"] == 0.0
+    for key in ("fx", "fy", "cx", "cy", "k1", "k2"):
+        assert auto.std_intrinsics[key] == pytest.approx(auto.std_intrinsics_opencv[key], rel=1e-3)
 
 
 def test_view_rejection_drops_views_taken_at_another_zoom(scene):
@@ -121,8 +131,8 @@ def test_view_rejection_drops_views_taken_at_another_zoom(scene):
     extra = sy.render_views(CHESS, zoomed, poses[:2], rng=rng, **RENDER)[0]
     views = views_from_arrays(left[:12] + extra)
     det = detect_views(views, CHESS, progress=False)
-    plain = calibrate_mono(det)
-    rejected = calibrate_mono(det, CalibrationOptions(reject_k=3.0))
+    plain = calibrate_mono(det, OPENCV)
+    rejected = calibrate_mono(det, CalibrationOptions(reject_k=3.0))       # radial terms chosen on all 14 views
     assert sorted(r["name"] for r in rejected.rejected) == ["view012", "view013"]
     assert rejected.rms < 0.05 < plain.rms
     assert abs(rejected.camera.K[0, 0] / FX - 1) < 0.0007 < 0.0015 < abs(plain.camera.K[0, 0] / FX - 1)
@@ -133,15 +143,19 @@ def test_view_rejection_drops_views_taken_at_another_zoom(scene):
 def test_fixed_principal_point_aspect_ratio_and_rational_model(stereo):
     res, _ = stereo
     det = res.detections_left
-    base = calibrate_mono(det)
-    fixed = calibrate_mono(det, CalibrationOptions(fix_principal_point=True, fix_aspect=True))
+    base = res.left
+    fixed = calibrate_mono(det, CalibrationOptions(fix_principal_point=True, fix_aspect=True, k_coefficients=2))
     assert fixed.camera.K[0, 2] == (SIZE[0] - 1) / 2 and fixed.camera.K[1, 2] == (SIZE[1] - 1) / 2
     assert fixed.camera.K[0, 0] == pytest.approx(fixed.camera.K[1, 1], rel=1e-12)
     assert fixed.rms > base.rms                       # the true camera has fx ≠ fy and cx, cy off-centre
-    ratio = calibrate_mono(det, CalibrationOptions(fix_aspect=True, aspect_ratio=FX / FY))
+    assert fixed.std_intrinsics["cx"] == fixed.std_intrinsics["cy"] == 0.0 and not fixed.warnings
+    assert fixed.std_intrinsics["fx"] == pytest.approx(fixed.std_intrinsics["fy"], rel=1e-12)
+    assert fixed.std_intrinsics["fy"] == pytest.approx(fixed.std_intrinsics_opencv["fy"], rel=1e-3)   # OpenCV: σ fx 0
+    ratio = calibrate_mono(det, CalibrationOptions(fix_aspect=True, aspect_ratio=FX / FY, k_coefficients=2))
     assert ratio.camera.K[0, 0] / ratio.camera.K[1, 1] == pytest.approx(FX / FY, rel=1e-12)
     assert abs(ratio.camera.K[0, 0] / FX - 1) < 0.005
-    rational = calibrate_mono(det, CalibrationOptions(model="rational"))
+    assert ratio.std_intrinsics["fx"] / ratio.std_intrinsics["fy"] == pytest.approx(FX / FY, rel=1e-3)
+    rational = calibrate_mono(det, CalibrationOptions(model="rational", k_coefficients=6))
     assert rational.camera.dist.shape == (8,) and rational.camera.distortion_model == "rational_polynomial"
     assert rational.rms <= base.rms
     assert set(rational.std_intrinsics) == {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"}
@@ -169,8 +183,8 @@ def test_target_optimisation_recovers_a_deformed_board(rig):
     true[:, 2] = 3e-4 * (1 - np.sum(c ** 2, axis=1) / np.max(np.sum(c ** 2, axis=1)))
     poses = sy.random_board_poses(CHESS, rig.left, 12, rng, **POSES)
     det = _point_detections(CHESS, true, [(rig.left, T) for T in poses], rng, 0.05)
-    plain = calibrate_mono(det)
-    ro = calibrate_mono(det, CalibrationOptions(optimize_target=True))
+    plain = calibrate_mono(det, OPENCV)
+    ro = calibrate_mono(det, CalibrationOptions(optimize_target=True, k_coefficients=3))
     assert ro.rms < np.sqrt(2) * 0.05 < 0.1 < plain.rms      # RO reaches the noise floor √2 σ
     assert abs(ro.camera.K[0, 0] / FX - 1) < abs(plain.camera.K[0, 0] / FX - 1)
     fit = register_similarity(ro.object_points, true)

@@ -24,12 +24,16 @@ def folders():
     return DATA / "left", DATA / "right"
 
 
+#: OpenCV's defaults: all three radial coefficients (flags 0); our default chooses them
+OPENCV_OPTIONS = CalibrationOptions(k_coefficients=3)
+
+
 @pytest.fixture(scope="module")
 def opencv_like(folders):
-    return calibrate_stereo(*folders, OPENCV_WINDOW, progress=False)
+    return calibrate_stereo(*folders, OPENCV_WINDOW, OPENCV_OPTIONS, progress=False)
 
 
-def test_default_options_give_plain_opencvs_figures(opencv_like):
+def test_opencv_options_give_plain_opencvs_figures(opencv_like):
     res = opencv_like
     left, right, st = res.stereo.left.K, res.stereo.right.K, res.stereo
     assert len(st.pair_names) == 13 and st.used.all() and not res.unmatched_left and not res.unmatched_right
@@ -63,7 +67,7 @@ def test_same_detections_in_plain_opencv(opencv_like):
 def test_view_rejection_on_real_views(folders, opencv_like):
     """With OpenCV's fixed 11 px window, rejection at 2 × median drops the steep views whose
     corners the window drags (left02 and right02 above all) and halves the RMS."""
-    res = calibrate_stereo(*folders, OPENCV_WINDOW, CalibrationOptions(reject_k=2.0), progress=False)
+    res = calibrate_stereo(*folders, OPENCV_WINDOW, CalibrationOptions(k_coefficients=3, reject_k=2.0), progress=False)
     rejected_left = {r["name"] for r in res.left.rejected}
     rejected_right = {r["name"] for r in res.right.rejected}
     assert rejected_left == {"left02.jpg", "left13.jpg"}
@@ -81,3 +85,23 @@ def test_adaptive_window_needs_no_rejection(folders):
     assert not res.left.rejected and not res.right.rejected and not res.stereo.rejected
     assert res.left.rms < 0.18 and res.right.rms < 0.19 and res.stereo.rms < 0.2
     assert res.stereo.rectified_dy_px.max() < 0.7 and res.stereo.rectified_dy_px.mean() < 0.11
+
+
+def test_default_options_choose_two_radial_terms_and_keep_rectification(folders):
+    """The default k_coefficients='auto' on the real pairs: cross-validation finds no held-out
+    gain in k3 for either camera (k1 alone or no radial term is clearly worse), and the
+    rectified |Δy| stays at what all three terms give (0.108 px)."""
+    res = calibrate_stereo(*folders, DEFAULT, progress=False)
+    st = res.stereo
+    assert st.rectified_dy_px.mean() <= 0.11 and st.used.all()
+    for cal in (res.left, res.right):
+        sel = cal.model_selection
+        rms = {c["k"]: c["held_out_rms_px"] for c in sel["candidates"]}
+        assert cal.k_coefficients == sel["chosen"] == 2 and cal.camera.dist[4] == 0.0
+        assert sorted(rms) == [0, 1, 2, 3] and sel["folds"] == 10
+        assert rms[0] > 5 * rms[2] and rms[1] > 1.05 * rms[2] and abs(rms[3] / rms[2] - 1) < 0.01
+        assert f"k_coefficients = 2" in sel["reason"] and not cal.warnings
+        assert 0.3 < cal.std_intrinsics["cx"] < 0.6 and cal.std_intrinsics["k3"] == 0.0
+    plain = calibrate_stereo(*folders, DEFAULT, OPENCV_OPTIONS, progress=False).stereo
+    assert st.rectified_dy_px.mean() == pytest.approx(plain.rectified_dy_px.mean(), abs=0.002)
+    assert "k_coefficients = 2" in res.summary()

@@ -77,7 +77,8 @@ def test_calibrate_stereo_and_camera_on_real_pairs(shared_data, tmp_path):
     (tmp_path / "board.yaml").write_text("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 1.0\nunits: m\n"
                                          "subpix_window: 11\n")
     d = shared_data / "stereo_opencv"
-    p = run("calibrate", "stereo", d / "left", d / "right", "--board", tmp_path / "board.yaml", "--out", tmp_path / "s")
+    p = run("calibrate", "stereo", d / "left", d / "right", "--board", tmp_path / "board.yaml", "--out", tmp_path / "s",
+            "--k-coefficients", "3")
     assert "stereo: 13/13 pairs" in p.stdout
     left = read_camera_yaml(tmp_path / "s" / "left.yaml")
     assert abs(left.K[0, 0] - 536.07) < 0.01 and abs(left.K[1, 2] - 235.54) < 0.01     # plain OpenCV's figures
@@ -91,7 +92,7 @@ def test_calibrate_stereo_and_camera_on_real_pairs(shared_data, tmp_path):
 
 
 def test_calibrate_hand_eye_files(tmp_path):
-    from pipelines.calibration.hand_eye import synthetic_rig
+    from pipelines.calibration.hand_eye_synthetic import synthetic_rig
     from pipelines.io import write_tum
     rig = synthetic_rig(20, np.deg2rad(0.1), 0.3e-3, outlier_fraction=0.1, seed=1, noise_seed=2)
     t = 10.0 + np.arange(20) * 0.5
@@ -103,8 +104,10 @@ def test_calibrate_hand_eye_files(tmp_path):
     dt, dr = geometry.pose_error(X.matrix, rig.X)
     assert dt < 1e-3 and np.rad2deg(dr) < 0.2 and X.covariance is not None
     p = run("calibrate", "hand-eye", tmp_path / "hand.tum", tmp_path / "eye.tum", "--model", "axzb",
-            "-o", tmp_path / "X2.yaml", "--z-output", tmp_path / "Z.yaml")
-    assert (tmp_path / "Z.yaml").is_file()
+            "-o", tmp_path / "X2.yaml", "--z-output", tmp_path / "Z.yaml", "--compare")
+    assert (tmp_path / "Z.yaml").is_file() and "| opencv-horaud |" in p.stdout and "residual over all 20 poses" in p.stdout
+    p = run("calibrate", "hand-eye", tmp_path / "hand.tum", tmp_path / "eye.tum", "--invert-eye", "-o", tmp_path / "W.yaml")
+    assert "wrong way round" in p.stdout and "--invert-eye" in p.stdout
     p = run("calibrate", "hand-eye", tmp_path / "hand.tum", tmp_path / "eye.tum", "--tolerance-s", "0.0001",
             "-o", tmp_path / "X3.yaml", ok=False)
     assert p.returncode == 2 and "no pose pairs" in p.stderr and "Traceback" not in p.stderr

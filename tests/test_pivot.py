@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from pipelines import geometry as g
-from pipelines.calibration.pivot import (METHODS, pivot_calibration, read_pivot_poses, rotation_spread_deg)
+from pipelines.calibration.pivot import (METHODS, PLAUSIBLE_RMS_DISTANCE_MM, chi3_quantile, pivot_calibration,
+                                         read_pivot_poses, rotation_spread_deg)
 from pipelines.errors import CalibrationError
 from pipelines.io import read_transform_yaml, write_transform_yaml
 
@@ -41,20 +42,21 @@ def test_real_algebraic_matches_scikit_surgery(real_poses):
     res = pivot_calibration(real_poses.T, "algebraic")
     assert np.abs(res.tip_offset * 1e3 - [-14.4732, 394.6344, -7.4066]).max() < 1e-3
     assert np.abs(res.pivot_point * 1e3 - [-804.7418, -85.4745, -2112.1312]).max() < 1e-3
-    assert abs(res.rms_coord * 1e3 - 1.7607) < 1e-4
-    assert abs(res.rms_distance * 1e3 - 3.050) < 1e-3
-    assert np.isclose(res.rms_distance, np.sqrt(3) * res.rms_coord)
-    assert res.n_inliers == res.n_poses == 57
+    assert abs(res.rms_coord_all * 1e3 - 1.7607) < 1e-4
+    assert abs(res.rms_distance_all * 1e3 - 3.050) < 1e-3
+    assert np.isclose(res.rms_distance_all, np.sqrt(3) * res.rms_coord_all)
+    assert res.n_inliers == res.n_poses == 57 and res.rms_coord_inliers == res.rms_coord_all
     assert 20 < res.rotation_spread_deg < 40
     # the recording is noisy: the worst pose is about 12 mm off
-    assert 11e-3 < res.max_distance < 13e-3
+    assert 11e-3 < res.max_distance_all < 13e-3
+    assert res.warnings == []                     # noisy, but a pivoting motion
 
 
 def test_real_sphere_matches_scikit_surgery(real_poses):
     res = pivot_calibration(real_poses.T, "sphere")
     # scikit-surgerycalibration fits the same geometric sphere (‖t_i − c‖ − r) to the translations
     assert np.abs(res.tip_offset * 1e3 - [-16.793, 382.777, -7.257]).max() < 1e-3
-    assert abs(res.rms_coord * 1e3 - 2.3456) < 1e-4
+    assert abs(res.rms_coord_all * 1e3 - 2.3456) < 1e-4
 
 
 def test_real_ransac_finds_a_better_inlier_set(real_poses):
@@ -63,11 +65,11 @@ def test_real_ransac_finds_a_better_inlier_set(real_poses):
     assert np.array_equal(res.inliers, again.inliers) and np.array_equal(res.tip_offset, again.tip_offset)
     # scikit-surgery (defaults, seed 0): 46 inliers, residual 1.0903 mm. We keep more poses ...
     assert res.n_inliers >= 46
-    assert res.max_distance < 4e-3 <= res.distances[~res.inliers].min()
-    assert res.rms_coord < pivot_calibration(real_poses.T).rms_coord
+    assert res.max_distance_inliers < 4e-3 <= res.distances[~res.inliers].min()
+    assert res.rms_coord_inliers < pivot_calibration(real_poses.T, "algebraic").rms_coord_all
     # ... and the 46 best of them fit better than their 46
     best46 = np.argsort(res.distances)[:46]
-    assert pivot_calibration(real_poses.T[best46]).rms_coord * 1e3 < 1.0903
+    assert pivot_calibration(real_poses.T[best46], "algebraic").rms_coord_all * 1e3 < 1.0903
 
 
 def test_read_pivot_poses_counts_skipped_lines(tmp_path, real_poses, shared_data):
@@ -92,7 +94,7 @@ def test_noise_free_poses_recover_tip_and_pivot(method, seed):
     res = pivot_calibration(T, method, threshold_mm=1.0, seed=seed)
     assert np.abs(res.tip_offset - tip).max() < 1e-6
     assert np.abs(res.pivot_point - pivot).max() < 1e-6
-    assert res.rms_coord < 1e-9 and res.n_inliers == len(T)
+    assert res.rms_coord_all < 1e-9 and res.n_inliers == len(T)
     assert res.method == method
 
 
@@ -195,19 +197,20 @@ def test_bad_input_is_named():
         pivot_calibration(sheared)
     with pytest.raises(CalibrationError, match="method must be one of"):
         pivot_calibration(T, "lsq")
-    with pytest.raises(CalibrationError, match="threshold must be a positive distance"):
-        pivot_calibration(T, "ransac", threshold_mm=-1)
+    for method in ("ransac", "robust"):
+        with pytest.raises(CalibrationError, match="threshold must be a positive distance"):
+            pivot_calibration(T, method, threshold_mm=-1)
     with pytest.raises(CalibrationError, match="no model with at least 4 inliers"):
         pivot_calibration(add_noise(np.random.default_rng(1), T, 5e-3), "ransac", threshold_mm=0.01)
 
 
 # --------------------------------------------------------------------------- record
-@pytest.mark.parametrize("method", ["algebraic", "ransac"])
+@pytest.mark.parametrize("method", ["algebraic", "ransac", "robust"])
 def test_record_round_trip_keeps_tip_and_covariance(tmp_path, method):
     rng = np.random.default_rng(4)
     T = add_noise(rng, pivot_poses(rng, 25), 0.3e-3)
     T[3, :3, 3] += 0.02
-    res = pivot_calibration(T, method, threshold_mm=2.0)
+    res = pivot_calibration(T, method, threshold_mm=None if method == "robust" else 2.0)
     write_transform_yaml(tmp_path / "tip.yaml", res.to_record("pointer", skipped_lines=3))
     rec = read_transform_yaml(tmp_path / "tip.yaml")
     assert (rec.parent, rec.child, rec.method) == ("pointer", "tip", f"pivot_{method}")
@@ -218,7 +221,178 @@ def test_record_round_trip_keeps_tip_and_covariance(tmp_path, method):
     assert np.allclose(rec.extra["pivot_point_tracker_m"], res.pivot_point)
     assert np.allclose(rec.extra["pivot_covariance_tracker_m2"], res.pivot_covariance)
     assert rec.extra["skipped_lines"] == 3 and rec.n_samples == res.n_inliers
-    assert rec.extra["outlier_indices"] == ([3] if method == "ransac" else [])
-    assert np.isclose(rec.residuals["rms_coord_m"], res.rms_coord)
-    assert np.isclose(rec.residuals["rms_distance_m"], res.rms_distance)
-    assert "1σ" in res.summary() and f"{res.n_inliers} of 25 poses" in res.summary()
+    if method == "robust":             # σ̂ from 25 poses is rough: a clean pose or two beyond k·σ̂ may go too
+        assert 3 in rec.extra["outlier_indices"] and len(rec.extra["outlier_indices"]) <= 3
+    else:
+        assert rec.extra["outlier_indices"] == ([] if method == "algebraic" else [3])
+    # every residual figure is named for the poses it covers
+    assert set(rec.residuals) == {f"{s}_{f}_m" for s in ("inliers", "all_poses")
+                                  for f in ("rms_coord", "rms_distance", "mean_distance", "max_distance")}
+    assert np.isclose(rec.residuals["inliers_rms_coord_m"], res.rms_coord_inliers)
+    assert np.isclose(rec.residuals["inliers_rms_distance_m"], res.rms_distance_inliers)
+    assert np.isclose(rec.residuals["all_poses_rms_coord_m"], res.rms_coord_all)
+    assert np.isclose(rec.residuals["all_poses_max_distance_m"], np.abs(res.distances).max())
+    if method != "algebraic":          # the 20 mm outlier is in the all-poses figures only
+        assert rec.residuals["inliers_max_distance_m"] < 2e-3 < 19e-3 < rec.residuals["all_poses_max_distance_m"]
+    # one 20 mm slip in 25 poses puts the RMS distance over all poses above 5 mm: the record says so
+    assert rec.extra["warnings"] == res.warnings and len(res.warnings) == 1
+    assert res.rms_distance_all > PLAUSIBLE_RMS_DISTANCE_MM * 1e-3 and "implausible" in res.warnings[0]
+    text = res.summary()
+    assert "1σ" in text and f"{res.n_inliers} of 25 poses" in text
+    assert f"residual over the {res.n_inliers} inliers" in text and "residual over all 25 poses" in text
+
+
+# --------------------------------------------------------------------------- robust (no threshold)
+def test_chi3_quantile_matches_scipy():
+    from scipy.stats import chi
+    for q in (0.005, 0.25, 0.495, 0.5, 0.975, 0.99, 0.999):
+        assert chi3_quantile(q) == pytest.approx(chi.ppf(q, 3), rel=1e-12)
+    with pytest.raises(CalibrationError, match="quantile must lie in"):
+        chi3_quantile(1.0)
+
+
+def outlier_case(seed, n=300, sigma=0.1e-3, fraction=0.1, displacement=3e-3):
+    """n pivoting poses, isotropic translation noise σ per axis; a fraction of them displaced by 3 mm in a
+    random direction (a tip that slipped). Returns (T, clean mask)."""
+    rng = np.random.default_rng(seed)
+    T = add_noise(rng, pivot_poses(rng, n), sigma)
+    bad = rng.choice(n, int(round(fraction * n)), replace=False)
+    u = rng.normal(size=(len(bad), 3))
+    T[bad, :3, 3] += displacement * u / np.linalg.norm(u, axis=1, keepdims=True)
+    clean = np.ones(n, bool)
+    clean[bad] = False
+    return T, clean
+
+
+def test_robust_default_matches_the_inlier_only_fit_with_10_percent_outliers():
+    """Acceptance (issue 11): with default options the tip error is at most 1.5× that of least squares on
+    the true inliers; RANSAC's default 4 mm threshold keeps the 3 mm outliers."""
+    err, ref_err, ransac_err = [], [], []
+    for seed in range(5):
+        T, clean = outlier_case(seed)
+        res = pivot_calibration(T)
+        assert res.method == "robust" and not res.settings["threshold_given"]
+        assert not (res.inliers & ~clean).any()                 # every outlier rejected ...
+        assert res.inliers[clean].mean() > 0.95                  # ... and hardly a clean pose lost
+        assert res.settings["sigma_scale_m"] == pytest.approx(0.1e-3, rel=0.15)
+        ref = pivot_calibration(T[clean], "algebraic")
+        err.append(np.linalg.norm(res.tip_offset - TIP))
+        ref_err.append(np.linalg.norm(ref.tip_offset - TIP))
+        ransac_err.append(np.linalg.norm(pivot_calibration(T, "ransac").tip_offset - TIP))
+        assert err[-1] <= 1.5 * ref_err[-1]
+    rms = lambda e: np.sqrt(np.mean(np.square(e)))              # noqa: E731
+    assert rms(err) <= 1.1 * rms(ref_err)
+    assert rms(ransac_err) > 3 * rms(ref_err)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_robust_keeps_clean_gaussian_poses(seed):
+    rng = np.random.default_rng(100 + seed)
+    sigma = 0.2e-3
+    T = add_noise(rng, pivot_poses(rng, 1000), sigma)
+    res = pivot_calibration(T)
+    assert res.n_inliers >= 0.95 * res.n_poses                  # 2.5 % expected outside k·σ
+    assert res.settings["sigma_scale_m"] == pytest.approx(sigma, rel=0.1)
+    assert res.settings["threshold_m"] == pytest.approx(chi3_quantile(0.975) * res.settings["sigma_scale_m"])
+    assert res.settings["converged"] and res.warnings == []
+    assert np.linalg.norm(res.tip_offset - pivot_calibration(T, "algebraic").tip_offset) < 0.5 * np.sqrt(
+        np.trace(res.tip_covariance))
+
+
+def test_robust_covariance_matches_the_spread_of_estimates():
+    # the truncation at k·σ̂ must not shrink the reported covariance
+    _, tips, cov = _spread_of_estimates("robust", 0.3e-3, 0.0)
+    assert abs(np.trace(np.cov(tips.T)) / np.trace(cov[:3, :3]) - 1) < 0.15
+
+
+def test_robust_threshold_override_and_quantile():
+    T, clean = outlier_case(7, n=80)
+    res = pivot_calibration(T, threshold_mm=2.0)
+    assert res.settings["threshold_given"] and res.settings["threshold_m"] == 2e-3
+    assert np.array_equal(res.inliers, res.distances < 2e-3) and np.array_equal(res.inliers, clean)
+    tight = pivot_calibration(T, inlier_quantile=0.9)
+    assert tight.settings["k"] == pytest.approx(chi3_quantile(0.9)) and tight.n_inliers < res.n_inliers
+    with pytest.raises(CalibrationError, match="only 0 of 80 poses within the given 0.001 mm"):
+        pivot_calibration(T, threshold_mm=1e-3)
+    with pytest.raises(CalibrationError, match="inlier quantile must lie in"):
+        pivot_calibration(T, inlier_quantile=1.5)
+
+
+def test_robust_on_real_sksurgery_poses(real_poses):
+    res = pivot_calibration(real_poses.T)
+    again = pivot_calibration(real_poses.T)
+    assert np.array_equal(res.inliers, again.inliers) and np.array_equal(res.tip_offset, again.tip_offset)
+    # scikit-surgery's RANSAC (4 mm, seed 0): 1.0903 mm over 46 inliers. Ours, without a threshold: 1.0302 mm
+    # over 47 (issue 11: ≤ 1.09 mm), and its best 46 fit better than theirs.
+    assert res.n_inliers == 47 and res.rms_coord_inliers <= 1.09e-3
+    best46 = np.argsort(res.distances)[:46]
+    assert pivot_calibration(real_poses.T[best46], "algebraic").rms_coord_all < 1.0903e-3
+    # the all-poses figure is named and larger; the 12 mm pose is an outlier
+    assert res.rms_coord_all > 1.6e-3 and res.max_distance_all > 12e-3 > 4e-3 > res.max_distance_inliers
+    assert 2e-3 < res.settings["threshold_m"] < 5e-3 and res.warnings == []
+
+
+def test_robust_on_real_atracsys_poses(shared_data):
+    path = shared_data / "pivot_lcsr_20230824" / "pivot.tum"
+    if not path.is_file():
+        pytest.skip(f"real pivot recording {path} is absent")
+    T = read_pivot_poses(path).T
+    lsq = pivot_calibration(T, "algebraic")
+    assert abs(lsq.rms_coord_all * 1e3 - 0.2203) < 1e-4               # the data README's least squares
+    res = pivot_calibration(T)
+    # clearly below least squares without being told a threshold, keeping over 90 % of the poses
+    assert res.rms_coord_inliers < 0.19e-3 and res.n_inliers > 850
+    assert res.rms_coord_all >= lsq.rms_coord_all                    # LSQ minimises the all-poses figure
+    assert res.settings["threshold_m"] < 1e-3 and res.warnings == []
+
+
+def test_poses_that_are_not_a_pivoting_motion_get_a_warning():
+    rng = np.random.default_rng(3)
+    T = np.stack([np.eye(4)] * 60)
+    T[:, :3, :3] = g.so3_exp(rng.normal(0, 1.0, (60, 3)))
+    T[:, :3, 3] = rng.uniform(-0.2, 0.2, (60, 3))
+    with pytest.raises(CalibrationError, match="no model with at least 4 inliers within 4 mm"):
+        pivot_calibration(T, "ransac")
+    for method in ("robust", "algebraic", "sphere"):
+        res = pivot_calibration(T, method)
+        assert res.rms_distance_all * 1e3 > PLAUSIBLE_RMS_DISTANCE_MM
+        assert any("implausible for a tool pivoting" in w for w in res.warnings)
+        assert "warning: RMS distance over all 60 poses" in res.summary()
+        assert res.to_record().extra["warnings"] == res.warnings
+
+
+# --------------------------------------------------------------------------- command line
+def test_cli_default_is_robust_and_names_both_residuals(real_poses, shared_data, tmp_path):
+    from test_cli import run
+    tum = shared_data / "pivot_sksurgery" / "poses.tum"
+    p = run("calibrate", "pivot", tum, "-o", tmp_path / "tip.yaml")
+    assert "pivot calibration (robust): 47 of 57 poses used (inliers)" in p.stdout
+    ref = pivot_calibration(real_poses.T)
+    assert f"residual over the 47 inliers: RMS per coordinate {ref.rms_coord_inliers * 1e3:.4f} mm" in p.stdout
+    assert f"residual over all 57 poses: RMS per coordinate {ref.rms_coord_all * 1e3:.4f} mm" in p.stdout
+    assert "σ̂" in p.stdout and "warning" not in p.stdout + p.stderr
+    rec = read_transform_yaml(tmp_path / "tip.yaml")
+    assert rec.method == "pivot_robust" and rec.n_samples == 47 and np.allclose(rec.matrix[:3, 3], ref.tip_offset)
+    assert np.isclose(rec.residuals["inliers_rms_coord_m"], ref.rms_coord_inliers)
+    assert np.isclose(rec.residuals["all_poses_rms_coord_m"], ref.rms_coord_all)
+    assert rec.extra["settings"]["threshold_given"] is False and rec.extra["warnings"] == []
+    # --threshold-mm overrides the estimate, --inlier-quantile sets k
+    p = run("calibrate", "pivot", tum, "--threshold-mm", "4", "-o", tmp_path / "tip4.yaml")
+    assert "inlier threshold 4.0000 mm (given)" in p.stdout
+    p = run("calibrate", "pivot", tum, "--inlier-quantile", "0.9", "-o", tmp_path / "tip9.yaml")
+    assert read_transform_yaml(tmp_path / "tip9.yaml").extra["settings"]["inlier_quantile"] == 0.9
+
+
+def test_cli_warns_about_poses_that_are_not_a_pivoting_motion(tmp_path):
+    from test_cli import run
+    rng = np.random.default_rng(8)
+    T = np.stack([np.eye(4)] * 50)
+    T[:, :3, :3] = g.so3_exp(rng.normal(0, 1.0, (50, 3)))
+    T[:, :3, 3] = rng.uniform(-0.3, 0.3, (50, 3))
+    from pipelines.io import write_tum
+    write_tum(tmp_path / "random.tum", np.arange(50) * 0.01, T)
+    p = run("calibrate", "pivot", tmp_path / "random.tum", "-o", tmp_path / "tip.yaml")
+    assert f"warning: {tmp_path / 'random.tum'}: RMS distance over all 50 poses" in p.stderr
+    assert "implausible for a tool pivoting about a fixed point" in p.stderr
+    assert "warning: RMS distance over all 50 poses" in p.stdout
+    assert any("implausible" in w for w in read_transform_yaml(tmp_path / "tip.yaml").extra["warnings"])

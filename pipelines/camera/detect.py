@@ -12,7 +12,14 @@
 * Chessboard, ``detector: sb``: ``cv2.findChessboardCornersSB`` with CALIB_CB_ACCURACY and
   NORMALIZE_IMAGE (Duda and Frese, "Accurate detection and localization of checkerboard
   corners for calibration", BMVC 2018): localises corners without a window to tune and copes
-  with blur and noise; it needs the full board to be seen, like the classic detector.
+  with blur and noise; it needs the full board to be seen, like the classic detector. It may
+  report the corners in the reverse order of the classic detector (the board frame turned by
+  180°). Measured on rendered 640×480 views (10–16 views, held-out reprojection RMS): sharp
+  views (blur σ 0.8 px, noise 2 grey levels) classic 0.027 px, SB 0.083 px; blurred ones
+  (σ 3 px, noise 8) classic 0.22 px, SB 0.076 px. It is also slower (about 0.15 s per
+  640×480 view, 0.5 s per 1280×1024 view, against a few ms). ``CalibrationOptions.detector``
+  overrides the board's choice, and ``auto`` runs both and keeps the one with the lower
+  held-out error (:func:`pipelines.camera.calibrate.select_detector`).
 * ChArUco: ``cv2.aruco.CharucoDetector(board).detectBoard(image)``, ``board.matchImagePoints``
   for the object points, and a second ``cornerSubPix`` pass in a window clear of the markers
   (:func:`detect_charuco`); partial views are kept when they show at least

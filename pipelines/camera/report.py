@@ -12,11 +12,21 @@ Stereo YAML keys (plain YAML, matrices as row-major nested lists, lengths in met
     baseline_m                    # ‖T‖
     R1, R2: 3×3, P1, P2: 3×4, Q: 4×4   # cv2.stereoRectify (CALIB_ZERO_DISPARITY)
     rms_px, n_pairs
+    intrinsics:                   # per camera name (when the mono calibrations are given):
+      left: {k_coefficients, tangential, k_coefficients_reason,   # radial terms estimated, and why
+             principal_point_sigma_px: [σ cx, σ cy]}               # mono calibration's σ
 
-Report JSON: ``cameras`` (per camera: intrinsics, standard deviations, RMS, one entry per view
-with name, found, used, rms_px, n_corners, warning; rejected views; calibration rounds), and
-for stereo ``stereo`` (R, T, baseline, covariance of T_left_right, epipolar error before and
-after rectification as mean/std/max px, one entry per pair). Markdown says the same for a person.
+Report JSON: ``cameras`` (per camera: intrinsics, standard deviations (``std_intrinsics``,
+Gauss–Newton with the board poses marginalised; ``std_intrinsics_opencv``, OpenCV's own),
+``principal_point_sigma_px``, ``k_coefficients`` and ``model_selection`` (the
+cross-validation: per candidate count ``k`` its held-out and fit RMS px, paired difference to
+the best and its standard error px², last radial term with σ, per-view held-out MSE px²;
+``chosen``, ``reason``), ``calibration_warnings``, RMS, one entry per view with name, found,
+used, rms_px, n_corners, warning; rejected views; calibration rounds), ``detector_selection``
+(with ``detector: auto``: held-out RMS per detector and camera, chosen, reason; else null),
+and for stereo ``stereo`` (R, T, baseline, covariance of T_left_right, epipolar error before
+and after rectification as mean/std/max px, one entry per pair). Markdown says the same for a
+person.
 """
 
 import io as _io
@@ -40,8 +50,9 @@ def _stats(values):
     return {"n": int(v.size), "mean": float(v.mean()), "std": float(v.std()), "max": float(v.max())}
 
 
-def write_stereo_yaml(path, stereo):
-    """Write a :class:`StereoCalibration` as the stereo YAML of the module docstring."""
+def write_stereo_yaml(path, stereo, monos=None):
+    """Write a :class:`StereoCalibration` as the stereo YAML of the module docstring; ``monos``
+    (the two :class:`MonoCalibration`) add the ``intrinsics`` block."""
     doc = {"image_width": stereo.left.width, "image_height": stereo.left.height,
            "left_camera": stereo.left.name, "right_camera": stereo.right.name, "units": "m",
            "R": np.asarray(stereo.R).tolist(), "T": np.asarray(stereo.T).ravel().tolist(),
@@ -49,6 +60,11 @@ def write_stereo_yaml(path, stereo):
            "F": np.asarray(stereo.F).tolist(), "baseline_m": stereo.baseline,
            "R1": stereo.R1.tolist(), "R2": stereo.R2.tolist(), "P1": stereo.P1.tolist(), "P2": stereo.P2.tolist(),
            "Q": stereo.Q.tolist(), "rms_px": stereo.rms, "n_pairs": int(stereo.used.sum())}
+    if monos:
+        doc["intrinsics"] = {m.camera.name: {
+            "k_coefficients": m.k_coefficients, "tangential": bool(m.options.tangential),
+            "k_coefficients_reason": _k_reason(m),
+            "principal_point_sigma_px": [float(v) for v in m.principal_point_sigma]} for m in monos}
     return atomic_write(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=140))
 
 
@@ -71,6 +87,11 @@ def read_stereo_yaml(path):
     return out
 
 
+def _k_reason(cal):
+    sel = cal.model_selection
+    return sel["reason"] if sel else f"k_coefficients = {cal.k_coefficients}: fixed by option"
+
+
 def _mono_json(cal, detections):
     by_name = {n: i for i, n in enumerate(cal.view_names)}
     views = []
@@ -82,6 +103,11 @@ def _mono_json(cal, detections):
     cam = cal.camera
     return {"name": cam.name, "image_size": [cam.width, cam.height], "distortion_model": cam.distortion_model,
             "K": cam.K.tolist(), "dist": cam.dist.tolist(), "std_intrinsics": cal.std_intrinsics,
+            "std_intrinsics_opencv": cal.std_intrinsics_opencv,
+            "covariance_intrinsics": None if cal.covariance_intrinsics is None else cal.covariance_intrinsics.tolist(),
+            "principal_point_sigma_px": list(cal.principal_point_sigma), "k_coefficients": cal.k_coefficients,
+            "tangential": bool(cal.options.tangential), "k_coefficients_reason": _k_reason(cal),
+            "model_selection": cal.model_selection, "calibration_warnings": list(cal.warnings),
             "rms_px": cal.rms, "n_images": len(detections), "n_found": len(cal.view_names),
             "n_used": int(cal.used.sum()), "n_points": cal.n_points, "views": views, "rejected": cal.rejected,
             "rounds": cal.rounds, "refined_object_points": None if cal.object_points is None else cal.object_points.tolist()}
@@ -133,8 +159,22 @@ def _mono_markdown(m):
         lines.append(f"| {name} (px) | {v:.4f} | {std.get(name, 0):.4f} |")
     for name, v in zip(list(std)[4:], m["dist"]):
         lines.append(f"| {name} | {v:.6g} | {std[name]:.3g} |")
-    lines += [f"| RMS reprojection (px) | {m['rms_px']:.4f} | |", "", "| view | corners | used | RMS (px) | note |",
-              "|---|---:|:---:|---:|---|"]
+    lines += [f"| RMS reprojection (px) | {m['rms_px']:.4f} | |", "",
+              "σ: Gauss–Newton with the board poses marginalised (0: held fixed); OpenCV's own σ(cx, cy): "
+              + ", ".join(_fmt((m["std_intrinsics_opencv"] or {}).get(k), ".3f") for k in ("cx", "cy")) + " px.", "",
+              f"Radial terms: {m['k_coefficients_reason']}."]
+    sel = m["model_selection"]
+    if sel and sel["candidates"]:
+        lines += ["", "| k | held-out RMS (px) | fit RMS (px) | Δ MSE vs best (px²) | SE (px²) | last term ± σ | chosen |",
+                  "|---:|---:|---:|---:|---:|---|:---:|"]
+        for c in sel["candidates"]:
+            t = c.get("last_term")
+            term = f"{t['name']} = {t['value']:.4g} ± {t['sigma']:.2g}" if t else "—"
+            lines.append(f"| {c['k']} | {_fmt(c['held_out_rms_px'])} | {_fmt(c.get('fit_rms_px'))} | "
+                         f"{_fmt(c.get('mean_diff_px2'), '.3g')} | {_fmt(c.get('se_px2'), '.3g')} | {term} | "
+                         f"{'yes' if c['k'] == sel['chosen'] else ''} |")
+    lines += [f"- warning: {w}" for w in m["calibration_warnings"]]
+    lines += ["", "| view | corners | used | RMS (px) | note |", "|---|---:|:---:|---:|---|"]
     for v in m["views"]:
         lines.append(f"| {v['name']} | {v['n_corners']} | {'yes' if v['used'] else 'no'} | {_fmt(v['rms_px'])} | "
                      f"{v['warning'] or ''} |")
@@ -207,17 +247,19 @@ def _mono_panel(title, cal):
 
 
 def write_calibration_report(out_dir, monos, detections, stereo=None, unmatched=None, board=None, options=None,
-                             warnings=()):
+                             warnings=(), detector_selection=None):
     """Write ``report.json``, ``report.md`` and ``per_view_errors.png`` into ``out_dir``.
 
     monos: list of :class:`MonoCalibration` (one, or left and right); detections: their
     :class:`DetectionSet` in the same order; stereo: :class:`StereoCalibration` or None;
-    unmatched: {"left": names, "right": names} for stereo folders. Returns {name: path}.
+    unmatched: {"left": names, "right": names} for stereo folders; detector_selection: the
+    dict of :func:`pipelines.camera.calibrate.select_detector` or None. Returns {name: path}.
     """
     from dataclasses import asdict
     out = Path(out_dir)
     doc = {"board": asdict(board) if board is not None else None,
            "options": asdict(options) if options is not None else None,
+           "detector_selection": detector_selection,
            "cameras": [_mono_json(c, d) for c, d in zip(monos, detections)],
            "warnings": list(warnings)}
     if stereo is not None:
@@ -227,7 +269,10 @@ def write_calibration_report(out_dir, monos, detections, stereo=None, unmatched=
     lines = ["# Camera calibration", ""]
     if board is not None:
         lines += [f"Board: {board.kind}, {board.corner_grid[0]}×{board.corner_grid[1]} inner corners, "
-                  f"square {board.square_size * 1e3:g} mm.", ""]
+                  f"square {board.square_size * 1e3:g} mm"
+                  + (f", detector {board.detector}." if board.kind == "chessboard" else "."), ""]
+    if detector_selection:
+        lines += ["## Detector", "", f"{detector_selection['reason']}.", ""]
     for m in doc["cameras"]:
         lines += _mono_markdown(m) + [""]
     if stereo is not None:

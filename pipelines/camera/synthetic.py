@@ -314,3 +314,75 @@ def render_views(board, cameras, poses, rng=None, texture=None, **kwargs):
             images.append(render_board_view(board, cam.K, cam.dist, cam.T_cam_ref @ T, cam.image_size, rng=rng,
                                             texture=tex, **kwargs))
     return out
+
+
+# --------------------------------------------------------------------------- a narrow-field microscope
+#: image size (px) of the narrow-field stereo microscope of :func:`narrow_field_microscope`
+MICROSCOPE_IMAGE_SIZE = (1280, 1024)
+#: its two cameras: K (fx ≈ 2400 px: a 30° field across 1280 px) and plumb_bob distortion with k3 = 0
+MICROSCOPE_K = (np.array([[2400.0, 0.0, 647.3], [0.0, 2398.5, 506.9], [0.0, 0.0, 1.0]]),
+                np.array([[2395.0, 0.0, 635.8], [0.0, 2393.0, 518.4], [0.0, 0.0, 1.0]]))
+MICROSCOPE_DIST = (np.array([-0.06, 0.03, 2e-4, -1e-4, 0.0]), np.array([-0.05, 0.02, -1e-4, 2e-4, 0.0]))
+#: baseline (m) and convergence (degrees: the optical axes cross at about 250 mm)
+MICROSCOPE_BASELINE = 0.0245
+MICROSCOPE_CONVERGENCE_DEG = 5.6
+
+
+@dataclass
+class SyntheticStereoViews:
+    """Rendered stereo views of a board: the rig (ground truth), the board, the board poses
+    ``T_left_board`` (n, 4, 4) and the left and right uint8 images (n each)."""
+
+    rig: StereoRig
+    board: object
+    poses: np.ndarray
+    left: list
+    right: list
+
+
+def narrow_field_microscope(seed=0, n_views=15, blur_px=1.2, noise_sigma=2.0, supersample=2, board=None):
+    """Rendered calibration views of a narrow-field stereo microscope (a fixed, seeded case for
+    tests and benchmarks).
+
+    Rig: :data:`MICROSCOPE_K`, :data:`MICROSCOPE_DIST` (true k3 = 0), 1280×1024 px,
+    baseline 24.5 mm, axes converging by 5.6°. Board: a 9×6 inner-corner chessboard of 5 mm
+    squares (40 × 25 mm of corners, about a third of the 133 × 107 mm field at 250 mm) unless
+    ``board`` is given. ``n_views`` poses from :func:`random_board_poses` (depth 220–280 mm,
+    tilt 15–45°, centre within the middle 40 % of the image) drawn with
+    ``numpy.random.default_rng(seed)``, rendered with ``blur_px`` (σ px), ``noise_sigma``
+    (grey levels) and ``supersample``. About 2 s for 15 pairs. Returns :class:`SyntheticStereoViews`.
+    """
+    from .board import Board
+    rig = stereo_rig(MICROSCOPE_K[0], MICROSCOPE_DIST[0], baseline=MICROSCOPE_BASELINE, image_size=MICROSCOPE_IMAGE_SIZE,
+                     K_right=MICROSCOPE_K[1], dist_right=MICROSCOPE_DIST[1], convergence_deg=MICROSCOPE_CONVERGENCE_DEG)
+    board = Board("chessboard", 9, 6, 0.005) if board is None else board
+    rng = np.random.default_rng(seed)
+    poses = random_board_poses(board, rig, n_views, rng, distance=(0.22, 0.28), min_tilt_deg=15.0, max_tilt_deg=45.0,
+                               centre_range=(0.3, 0.7))
+    left, right = render_views(board, rig, poses, rng=rng, blur_px=blur_px, noise_sigma=noise_sigma,
+                               supersample=supersample)
+    return SyntheticStereoViews(rig=rig, board=board, poses=poses, left=left, right=right)
+
+
+def stereo_calibration_errors(result, rig):
+    """Figures of a stereo calibration against the rig it was made from.
+
+    result: a :class:`pipelines.camera.calibrate.StereoCalibrationResult`; rig: the
+    :class:`StereoRig`. Returns a dict: ``baseline_error_pct``, ``rotation_error_deg`` (of
+    R_right_left), ``rectified_dy_mean_px``, and per camera (``left``, ``right``):
+    ``fx_error_pct``, ``fy_error_pct``, ``pp_error_px`` (cx, cy), ``pp_sigma_px`` (σ cx, σ cy of
+    the mono calibration), ``k_coefficients``, ``dist`` (the coefficients), ``k3``.
+    """
+    st = result.stereo
+    dR = np.asarray(st.R) @ rig.T_right_left[:3, :3].T
+    out = {"baseline_error_pct": 100.0 * (st.baseline / rig.baseline - 1.0),
+           "rotation_error_deg": float(np.degrees(geometry.rotation_angle(dR))),
+           "rectified_dy_mean_px": float(np.mean(st.rectified_dy_px))}
+    for side, mono, cam, truth in (("left", result.left, st.left, rig.left), ("right", result.right, st.right, rig.right)):
+        K, Kt = cam.K, truth.K
+        out[side] = {"fx_error_pct": 100.0 * (K[0, 0] / Kt[0, 0] - 1.0), "fy_error_pct": 100.0 * (K[1, 1] / Kt[1, 1] - 1.0),
+                     "pp_error_px": (float(K[0, 2] - Kt[0, 2]), float(K[1, 2] - Kt[1, 2])),
+                     "pp_sigma_px": tuple(float(v) for v in mono.principal_point_sigma),
+                     "k_coefficients": mono.k_coefficients, "dist": np.asarray(cam.dist).tolist(),
+                     "k3": float(cam.dist[4]) if cam.dist.size > 4 else 0.0}
+    return out

@@ -259,3 +259,75 @@ def read_frame_times(path):
     if not times:
         raise FileFormatError(path, None, "no frame times after the header")
     return FrameTimes(np.array(index, dtype=np.int64), np.array(times))
+
+
+# --------------------------------------------------------------------------- pose pairing by time (hand-eye input)
+@dataclass
+class PosePairing:
+    """Two pose streams paired by nearest timestamp (see :func:`pair_poses_by_time`).
+
+    T_a, T_b (K, 4, 4); times_a, times_b (K,) seconds; index_a, index_b (K,) indices into the
+    inputs; dt (K,) = times_b − times_a. unmatched_a, unmatched_b: visible poses of each stream
+    left without a partner; invisible_a, invisible_b: poses dropped for a zero timestamp
+    (tracker "not visible").
+    """
+
+    T_a: np.ndarray
+    T_b: np.ndarray
+    times_a: np.ndarray
+    times_b: np.ndarray
+    index_a: np.ndarray
+    index_b: np.ndarray
+    dt: np.ndarray
+    unmatched_a: int
+    unmatched_b: int
+    invisible_a: int
+    invisible_b: int
+
+    def __len__(self):
+        return len(self.index_a)
+
+
+def _check_stream(times, T, name):
+    t = np.asarray(times, dtype=np.float64)
+    if t.ndim != 1 or not np.all(np.isfinite(t)):
+        raise SyncError(f"pairing: {name} times must be a finite 1-D array, got shape {t.shape}")
+    T = geometry.check_transform(T, name=f"pairing: {name} poses")
+    if T.shape != (len(t), 4, 4):
+        raise SyncError(f"pairing: {len(t)} {name} times but poses of shape {T.shape}")
+    return t, T
+
+
+def _smallest_gap(ta, tb):
+    """Smallest |ta[i] − tb[j]| over all pairs (seconds)."""
+    sb = np.sort(tb)
+    k = np.clip(np.searchsorted(sb, ta), 1, len(sb) - 1) if len(sb) > 1 else np.zeros(len(ta), int)
+    return float(np.min(np.minimum(np.abs(sb[k] - ta), np.abs(sb[np.maximum(k - 1, 0)] - ta))))
+
+
+def pair_poses_by_time(times_a: np.ndarray, T_a: np.ndarray, times_b: np.ndarray, T_b: np.ndarray,
+                       tolerance_s: float) -> "PosePairing":
+    """Pair two timestamped pose streams by nearest timestamp within ``tolerance_s`` seconds.
+
+    times_a (Na,), T_a (Na, 4, 4), times_b (Nb,), T_b (Nb, 4, 4). Poses stamped 0 are
+    "not visible" and dropped. Pairs are matched one to one by
+    :func:`pipelines.sync.streams.match_stamps` (within tolerance_s, closest first). Pairs come
+    out in the order of stream a. Returns a :class:`PosePairing` with the unmatched counts of both
+    sides. Raises SyncError if nothing pairs (reports the smallest gap seen).
+    """
+    ta, Ta = _check_stream(times_a, T_a, "a")
+    tb, Tb = _check_stream(times_b, T_b, "b")
+    if not tolerance_s > 0:
+        raise SyncError(f"pairing: tolerance_s must be > 0, got {tolerance_s}")
+    va, vb = np.flatnonzero(ta != 0), np.flatnonzero(tb != 0)
+    if len(va) == 0 or len(vb) == 0:
+        raise SyncError(f"pairing: no visible poses (nonzero stamps): {len(va)} in a, {len(vb)} in b")
+    pairs = match_stamps(ta[va], tb[vb], tolerance_s)
+    if len(pairs) == 0:
+        raise SyncError(f"pairing: no pose pairs within {tolerance_s:g} s; the smallest time gap is "
+                               f"{_smallest_gap(ta[va], tb[vb]):.6g} s (are the clocks offset?)")
+    ia, ib = va[pairs[:, 0]], vb[pairs[:, 1]]
+    return PosePairing(T_a=Ta[ia], T_b=Tb[ib], times_a=ta[ia], times_b=tb[ib], index_a=ia, index_b=ib,
+                       dt=tb[ib] - ta[ia], unmatched_a=int(len(va) - len(ia)), unmatched_b=int(len(vb) - len(ib)),
+                       invisible_a=int(len(ta) - len(va)), invisible_b=int(len(tb) - len(vb)))
+
