@@ -13,6 +13,9 @@ the prediction from its covariance; with 10 % outliers displaced 3 mm (300 poses
 method's tip error against least squares on the true inliers; and the residuals over the inliers
 and over all poses on the real recordings of ../shared/data.
 
+Intrinsics: a synthetic narrow-field stereo microscope, the default choice of radial terms
+against plain OpenCV's three.
+
 Prints Markdown. ``--quick`` runs a short version (8 trials, one noise level).
 """
 
@@ -43,6 +46,7 @@ OPENCV = {f"opencv {m.upper()}": (lambda H, E, m=m: opencv_hand_eye(H, E, m)) fo
 OPENCV.update({f"opencv {m.upper()} (AX=ZB)": (lambda H, E, m=m: opencv_robot_world_hand_eye(H, E, m))
                for m in CV_ROBOT_WORLD})
 TOLD = "ml told the true noise"
+WRONG = "ml in the wrong frame (T_marker_tracker)"
 METHODS = {**OURS, **OPENCV}
 
 
@@ -52,7 +56,8 @@ def hand_eye_trial(task):
     n_poses, sigma_rot_deg, geometry_seed, noise_seed = task
     rig = tracker_rig(n_poses, 0.1e-3, np.radians(sigma_rot_deg), seed=geometry_seed, noise_seed=noise_seed)
     H, E = rig.T_base_hand, rig.T_cam_target
-    fns = {**METHODS, TOLD: lambda H, E: he.hand_eye_ml(H, E, measured="target_cam", noise=rig.noise_cov)}
+    fns = {**METHODS, TOLD: lambda H, E: he.hand_eye_ml(H, E, measured="target_cam", noise=rig.noise_cov),
+           WRONG: lambda H, E: he.hand_eye_ml(H, E, measured="cam_target")}
     errors, ml = {}, None
     for name, fn in fns.items():
         try:
@@ -87,7 +92,7 @@ def hand_eye_section(pool, args):
           "noise per trial (fixed seeds). Cells: median / p90 of the rotation (°) and translation (mm) error.\n")
     tasks = [(args.poses, lv, 1000 + k, 5000 + 1000 * li + k) for li, lv in enumerate(levels) for k in range(args.trials)]
     out = list(pool.map(hand_eye_trial, tasks, chunksize=2))
-    names = [*METHODS, TOLD]
+    names = [*METHODS, TOLD, WRONG]
     print("| method | " + " | ".join(f"rot ° (σ_rot {lv}°) | trans mm (σ_rot {lv}°)" for lv in levels) + " |")
     print("|---|" + "---:|" * (2 * len(levels)))
     errs = {}
@@ -184,7 +189,73 @@ def hand_eye_real():
     t2 = time.perf_counter() - t0
     print(f"\n- default {ours:.4f} mm vs best OpenCV {figs[best][0]:.4f} mm ({best}): "
           f"{100 * (1 - ours / figs[best][0]):+.1f} %; target ≤ 1.92 mm: {'met' if ours <= 1.92 else 'NOT met'}")
-    print(f"- default on 1002 pairs (the recording twice): {t2:.2f} s (target ≤ 5 s)\n")
+    print(f"- default on 1002 pairs (the recording twice): {t2:.2f} s (target ≤ 5 s)")
+    check = he.check_input_orientation(A, M)
+    (t0, r0), (t1, r1) = check.figures["as given"], check.figures["eye poses inverted"]
+    print(f"- T_tracker_marker given as recorded (without --invert-eye): named "
+          f"{'yes' if check.message and '--invert-eye' in check.message else 'NO'}; median residual {t0:.2f} mm / "
+          f"{r0:.3f}° as given, {t1:.2f} mm / {r1:.3f}° inverted\n")
+
+
+# --------------------------------------------------------------------------- intrinsics
+def narrow_field_section(args):
+    """Stereo calibration of a synthetic narrow-field microscope (fx 2400 px, 24.5 mm baseline, true
+    k3 = 0, 15 views): the default automatic choice of radial terms against plain OpenCV's three."""
+    from pipelines.camera import synthetic as sy
+    from pipelines.camera.calibrate import CalibrationOptions, calibrate_stereo
+    seeds = (1,) if args.quick else (0, 1, 2, 3, 4)
+    print(f"## Intrinsics of a narrow-field stereo microscope (synthetic, 15 views, seeds {', '.join(map(str, seeds))})\n")
+    print("fx 2400 px, 1280×1024, baseline 24.5 mm, true k3 = 0; default options (radial terms chosen by held-out "
+          "views) against `--k-coefficients 3` (plain OpenCV). Principal-point error in units of its reported σ.\n")
+    print("| seed | options | radial terms L / R | fx error L / R % | baseline error % | worst cx, cy error px "
+          "| worst error / σ | k3 L / R | s |")
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    for seed in seeds:
+        case = sy.narrow_field_microscope(seed=seed)
+        for label, opts in (("default", CalibrationOptions()), ("3 terms", CalibrationOptions(k_coefficients=3))):
+            t0 = time.perf_counter()
+            res = calibrate_stereo(case.left, case.right, case.board, opts, progress=False)
+            sec = time.perf_counter() - t0
+            e = sy.stereo_calibration_errors(res, case.rig)
+            L, R = e["left"], e["right"]
+            pp = np.abs([*L["pp_error_px"], *R["pp_error_px"]])
+            z = pp / np.array([*L["pp_sigma_px"], *R["pp_sigma_px"]])
+            print(f"| {seed} | {label} | {L['k_coefficients']} / {R['k_coefficients']} | {L['fx_error_pct']:+.3f} / "
+                  f"{R['fx_error_pct']:+.3f} | {e['baseline_error_pct']:+.3f} | {pp.max():.2f} | {z.max():.2f} | "
+                  f"{L['k3']:+.2f} / {R['k3']:+.2f} | {sec:.1f} |")
+    print("\nTargets (issue 11): fx within 0.05 %, baseline within 0.1 %, each principal-point error within 2σ and "
+          "under 2 px, |k3| ≤ 1.\n")
+    stereo_real_section()
+
+
+def stereo_real_section():
+    """OpenCV's 13 sample stereo pairs (../shared/data/stereo_opencv, square = 1): plain OpenCV's settings
+    (11 px corner window, three radial terms) against the defaults."""
+    from pathlib import Path
+
+    from pipelines.camera.board import Board
+    from pipelines.camera.calibrate import CalibrationOptions, calibrate_stereo
+    d = Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo_opencv"
+    if not d.is_dir():
+        print(f"## Stereo calibration on OpenCV's sample pairs\n\n({d} not found)\n")
+        return
+    print("## Stereo calibration on OpenCV's sample pairs (13 pairs, 640×480, square = 1)\n")
+    print("| settings | radial terms L / R | left RMS px | right RMS px | stereo RMS px | baseline | rectified \\|Δy\\| px "
+          "mean ± sd | σ cx L / R px |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    runs = (("plain OpenCV: 11 px window, 3 radial terms", Board("chessboard", 9, 6, 1.0, subpix_window=11),
+             CalibrationOptions(k_coefficients=3)),
+            ("11 px window, `--reject-k 2`, 3 radial terms", Board("chessboard", 9, 6, 1.0, subpix_window=11),
+             CalibrationOptions(k_coefficients=3, reject_k=2.0)),
+            ("default (window from the corner spacing, radial terms chosen)", Board("chessboard", 9, 6, 1.0),
+             CalibrationOptions()))
+    for label, board, opts in runs:
+        r = calibrate_stereo(d / "left", d / "right", board, opts, progress=False)
+        dy = np.abs(r.stereo.rectified_dy_px)
+        print(f"| {label} | {r.left.k_coefficients} / {r.right.k_coefficients} | {r.left.rms:.4f} | {r.right.rms:.4f} | "
+              f"{r.stereo.rms:.4f} | {r.stereo.baseline:.4f} | {dy.mean():.4f} ± {dy.std():.4f} | "
+              f"{r.left.principal_point_sigma[0]:.3f} / {r.right.principal_point_sigma[0]:.3f} |")
+    print()
 
 
 # --------------------------------------------------------------------------- pivot
@@ -316,6 +387,7 @@ def main(argv=None):
     with ProcessPoolExecutor(args.jobs) as pool:
         hand_eye_section(pool, args)
     pivot_section(args)
+    narrow_field_section(args)
     print(f"_run time {time.perf_counter() - t0:.0f} s_")
 
 

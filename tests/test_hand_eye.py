@@ -208,6 +208,8 @@ def test_wrong_way_round_input_is_named():
     assert c.better == "eye poses inverted" and c.message.index("--invert-eye") < c.message.find("--invert-hand")
     c = he.check_input_orientation(g.invert_transform(H), E)
     assert "--invert-hand" in c.message
+    # files in each other's place fit exactly as well (X' = Z⁻¹): no fit can tell, and none is claimed
+    assert he.check_input_orientation(E, H).message is None
     cam = synthetic_rig(15, np.radians(0.05), 0.1e-3, seed=2)
     assert he.check_input_orientation(cam.T_base_hand, cam.T_cam_target).message is None
     assert "--invert-eye" in he.check_input_orientation(cam.T_base_hand, g.invert_transform(cam.T_cam_target)).message

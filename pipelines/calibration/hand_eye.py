@@ -28,9 +28,9 @@ the residuals, so the two likelihoods compare directly; the rotation part is the
 
 **The default, :func:`hand_eye_ml`**: maximum likelihood over X and Z on the absolute poses (the
 AX = ZB form) with that noise model: hand poses exact, each measured pose perturbed by
-``δᵢ ~ N(0, diag(σ_t² I₃, σ_rot² I₃))``, σ_t and σ_rot estimated from the residuals (fit, estimate,
-refit; robust scale estimates), and a robust loss on each pose's Mahalanobis distance (Huber by default) that down-weights
-poses instead of dropping them. It starts from the best of the closed forms below and of
+``δᵢ ~ N(0, diag(σ_t² I₃, σ_rot² I₃))``, σ_t and σ_rot estimated from the residuals (fit,
+estimate, refit; robust scale estimates), and a robust loss on each pose's Mahalanobis distance
+(Huber by default, Cauchy for gross outliers) that down-weights poses instead of dropping them. It starts from the best of the closed forms below and of
 closed-form fits to random subsets (a least-median start that outliers cannot pull away).
 
 Closed forms (starts, and methods of their own): Tsai–Lenz, Park–Martin, Chou–Kamel and
@@ -73,10 +73,9 @@ CAUCHY_C = 6.0
 DOWNWEIGHT_REPORT = 0.5
 #: random pose subsets (and their size) solved in closed form for the least-median start
 N_SUBSETS, SUBSET_SIZE = 100, 6
-#: a variant of the input (eye or hand inverted) that fits this many times better is named
+#: a variant of the input (eye or hand inverted) whose product of median residuals is this many times
+#: smaller is named
 ORIENTATION_FACTOR = 4.0
-
-CLOSED_FORM_METHODS = ("tsai", "park", "chou-kamel", "daniilidis", "shah")
 
 
 # --------------------------------------------------------------------------- results
@@ -761,8 +760,9 @@ class OrientationCheck:
     message: str = None
 
 
-_VARIANT_FLAGS = {"eye poses inverted": "--invert-eye", "hand poses inverted": "--invert-hand",
-                  "hand and eye poses inverted": "--invert-hand --invert-eye"}
+_VARIANT_FLAGS = {"eye poses inverted": "if the eye file holds the inverse transform, pass --invert-eye",
+                  "hand poses inverted": "if the hand file holds the inverse transform, pass --invert-hand",
+                  "hand and eye poses inverted": "if both files hold inverse transforms, pass --invert-hand --invert-eye"}
 
 
 def check_input_orientation(T_base_hand: np.ndarray, T_cam_target: np.ndarray, seed: int = 0) -> "OrientationCheck":
@@ -772,6 +772,9 @@ def check_input_orientation(T_base_hand: np.ndarray, T_cam_target: np.ndarray, s
     of its median translation and rotation residuals in the better of the two measured frames.
     A variant whose product is :data:`ORIENTATION_FACTOR` times smaller than that of the poses as
     given is named, with the flag that applies it. Variants whose motion is degenerate are skipped.
+    Two readings can never be told apart by the fit, as the chain H X E = Z holds for both: the
+    hand and eye files in each other's place (then X' = Z⁻¹, Z' = X⁻¹), and both files inverted
+    (X' = Z, Z' = X); the message says so when such a twin fits as well.
     Returns an :class:`OrientationCheck`.
     """
     H, E = _check_poses(T_base_hand, T_cam_target, "orientation check")
@@ -799,19 +802,16 @@ def check_input_orientation(T_base_hand: np.ndarray, T_cam_target: np.ndarray, s
     fits = sorted((v for v in scores if v != "as given" and scores[v] < bound), key=scores.get)
     if not fits:
         return out
-    # an equally good variant that inverts only the eye poses (the usual slip: a tracker's
-    # T_tracker_marker given as it was recorded) is named first
-    if "eye poses inverted" in fits and scores["eye poses inverted"] < scores[fits[0]] + np.log(2.0):
-        fits.remove("eye poses inverted")
-        fits.insert(0, "eye poses inverted")
+    # variants that fit about equally well (within a factor 2) are named in the order of the usual
+    # slips, a tracker's T_tracker_marker given as recorded first
+    near = [v for v in fits if scores[v] < scores[fits[0]] + np.log(2.0)]
+    fits = sorted(near, key=list(_VARIANT_FLAGS).index) + [v for v in fits if v not in near]
     (t0, r0), (t1, r1) = figures["as given"], figures[fits[0]]
     out.better = fits[0]
     out.message = (f"the poses look the wrong way round: with the {fits[0]} the median residual is {t1:.3g} mm / "
-                   f"{r1:.3g}° instead of {t0:.3g} mm / {r0:.3g}°; if the file holds the inverse transform, pass "
-                   f"{_VARIANT_FLAGS[fits[0]]}")
+                   f"{r1:.3g}° instead of {t0:.3g} mm / {r0:.3g}°; {_VARIANT_FLAGS[fits[0]]}")
     others = [f"{_VARIANT_FLAGS[v]} ({figures[v][0]:.3g} mm / {figures[v][1]:.3g}°)" for v in fits[1:]]
     if others:
-        out.message += ("; also fitting: " + ", ".join(others)
-                        + " (inverting both the hand and the eye poses of a correct set fits as well, with X and Z swapped: only one "
-                        "reading is right)")
+        out.message += ("; also fitting: " + "; ".join(others) + " (only one reading is right: inverting both hand "
+                        "and eye poses of a correct set fits as well, with X and Z exchanged)")
     return out
