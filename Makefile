@@ -3,6 +3,7 @@
 #   make test    the test suite
 #   make demo    the whole chain on the sample rig session, report under out/demo/
 #   make bench   benchmarks; they print figures, nothing is asserted
+#   make check-install   a non-editable `pip install .` in a fresh venv runs `ambfpp demo` (.ci/check_install)
 #   make test-desktop   Debian desktop packages (xvfb, x11vnc, novnc, chromium, ...) + the VNC browser test
 SHELL := /bin/bash
 VENV := .venv
@@ -15,7 +16,7 @@ APT_PACKAGES := python3-venv python3-rospy python3-rosmaster python3-roslaunch \
   python3-geometry-msgs python3-sensor-msgs python3-rostopic ros-std-msgs \
   python3-tf2-msgs ros-geometry-msgs ros-sensor-msgs libosmesa6 libusb-1.0-0
 
-.PHONY: setup apt test demo bench clean
+.PHONY: setup apt test demo bench clean check-install
 
 setup: apt $(STAMP)
 
@@ -42,6 +43,10 @@ test: setup
 
 demo: setup
 	MPLBACKEND=Agg $(VENV)/bin/ambfpp demo --out out/demo
+
+# needs the Debian packages (python3-venv) only: the fresh venv installs its own wheels
+check-install: apt
+	bash .ci/check_install
 
 bench: setup
 	$(PY) bench/registration.py

@@ -98,8 +98,12 @@ Transforms (``T_world_tracker``, ``T_pre``, ``T_post``, ``pose``) take one of th
 * ``{translation: [x, y, z], quaternion_xyzw: [x, y, z, w], units: m, inverse: false}`` — inline
   rigid (either key may be left out: zero / identity).
 
-Every error (unknown key, wrong type, missing or unreadable file, non-rigid or NaN matrix,
-affine where rigid is needed) raises :class:`ConfigError`.
+The document is checked declaratively first (:data:`SCENE_SPEC`, built with
+:mod:`pipelines.io.spec`: known keys, types, ranges, name patterns; deeply nested or binary
+files are refused by the loader); what a spec cannot say (exactly one of ``topic`` and ``pose``,
+transforms and their files, shared topics) is checked after. Every error (unknown key, wrong
+type, missing or unreadable file, non-rigid or NaN matrix, affine where rigid is needed) raises
+:class:`ConfigError`.
 """
 
 import importlib.util
@@ -112,6 +116,7 @@ import numpy as np
 from pipelines import geometry
 from pipelines.errors import AmbfppError, FileFormatError, GeometryError
 from pipelines.io import UNIT_SCALE, read_transform_yaml, read_yaml_mapping
+from pipelines.io.spec import AnyOf, Array, Bool, Choice, Key, MapOf, Mapping, Number, SpecError, String
 
 from .chain import T_OPENCV_AMBFCAM, make_chain, world_pose
 
@@ -132,6 +137,35 @@ _NAME = r"[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*"
 NAME_RE = re.compile(rf"^{_NAME}$")
 TOPIC_RE = re.compile(rf"^[/~]?{_NAME}$")
 NAMESPACE_RE = re.compile(rf"^/({_NAME}/)?$")
+
+_TOPIC = String(TOPIC_RE, "a ROS topic name")
+#: a transform: a file path, or a mapping of the forms in the module docstring
+TRANSFORM_SPEC = AnyOf(
+    String(what="a file path", nonempty=True),
+    Mapping({"file": String(what="a file path", nonempty=True), "inverse": Bool(), "matrix": Array((4, 4)),
+             "translation": Array((3,)), "quaternion_xyzw": Array((4,)), "units": Choice(*UNIT_SCALE),
+             "transform_type": Choice("rigid", "similarity", "affine")}),
+    pick=lambda v: 0 if isinstance(v, str) else 1)
+OBJECT_SPEC = Mapping({"kind": Key(Choice(*KINDS), required=True, what=" or ".join(KINDS)), "topic": _TOPIC,
+                       "type": Choice(*INPUT_TYPES), "pose": TRANSFORM_SPEC, "T_pre": TRANSFORM_SPEC,
+                       "T_post": TRANSFORM_SPEC, "optical_frame": Choice(*OPTICAL_FRAMES), "command_topic": _TOPIC,
+                       "tf_frame": String(TOPIC_RE, "a frame name")})
+#: the declarative spec of a scene YAML (keys in the module docstring)
+SCENE_SPEC = Mapping({
+    "objects": Key(MapOf(OBJECT_SPEC, key=String(NAME_RE, "an AMBF object name (letters, digits, '_', '/')"),
+                         min_size=1, what="a mapping of AMBF objects"),
+                   required=True, what="AMBF object name → kind, topic or pose, ..."),
+    "world": Key(Mapping({"T_world_tracker": TRANSFORM_SPEC, "scale": Key(Number(minimum=0.0), default=1.0)}),
+                 default={"scale": 1.0}),
+    "rate_hz": Key(Number(minimum=0.0), default=DEFAULTS["rate_hz"]),
+    "status_rate_hz": Key(Number(minimum=0.0), default=DEFAULTS["status_rate_hz"]),
+    "log_period_s": Key(Number(minimum=0.0, inclusive=True), default=DEFAULTS["log_period_s"]),
+    "quaternion_tolerance": Key(Number(minimum=0.0), default=DEFAULTS["quaternion_tolerance"]),
+    "namespace": Key(String(NAMESPACE_RE, "a namespace that starts and ends with '/' (e.g. /ambf/env/)"),
+                     default=DEFAULTS["namespace"]),
+    "tf": Key(AnyOf(Bool(), Mapping({"parent_frame": String(TOPIC_RE, "a frame name")}),
+                    pick=lambda v: 1 if isinstance(v, dict) else 0), default=False),
+})
 
 
 class ConfigError(AmbfppError):
@@ -194,60 +228,17 @@ def tf_available():
         return False
 
 
-# --------------------------------------------------------------------------- small validators
-def _mapping(path, key, value, allowed):
-    if not isinstance(value, dict):
-        raise ConfigError(path, key, f"expected a mapping, got {_show(value)}")
-    unknown = [k for k in value if k not in allowed]
-    if unknown:
-        raise ConfigError(path, _join(key, str(unknown[0])),
-                          f"unknown key (expected one of {', '.join(allowed)})")
-    return value
-
-
+# --------------------------------------------------------------------------- checks
 def _join(key, sub):
     return f"{key}.{sub}" if key else sub
 
 
-def _show(value):
-    text = repr(value)
-    return f"{type(value).__name__} {text if len(text) < 60 else text[:57] + '...'}"
-
-
-def _number(path, key, value, minimum=None, strict=True):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(path, key, f"expected a number, got {_show(value)}")
-    v = float(value)
-    if not np.isfinite(v):
-        raise ConfigError(path, key, f"expected a finite number, got {value!r}")
-    if minimum is not None and (v <= minimum if strict else v < minimum):
-        raise ConfigError(path, key, f"must be {'>' if strict else '>='} {minimum:g}, got {value!r}")
-    return v
-
-
-def _string(path, key, value, pattern=None, what="a string"):
-    if not isinstance(value, str) or (pattern is not None and not pattern.match(value)):
-        raise ConfigError(path, key, f"expected {what}, got {_show(value)}")
-    return value
-
-
-def _choice(path, key, value, choices):
-    if value not in choices:
-        raise ConfigError(path, key, f"expected one of {', '.join(choices)}, got {_show(value)}")
-    return value
-
-
-def _array(path, key, value, shape):
-    what = "×".join(map(str, shape))
+def _check(path, spec, value, key=""):
+    """``spec.check(value, key)`` with a SpecError turned into a ConfigError naming the file."""
     try:
-        a = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ConfigError(path, key, f"expected {what} numbers, got {_show(value)}") from None
-    if a.shape != shape:
-        raise ConfigError(path, key, f"expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(path, key, "contains NaN or infinity")
-    return a
+        return spec.check(value, key)
+    except SpecError as e:
+        raise ConfigError(path, e.key or None, e.message) from None
 
 
 # --------------------------------------------------------------------------- transforms
@@ -270,13 +261,12 @@ def read_transform_spec(path, key, spec, base=None, allow_affine=False):
     Raises :class:`ConfigError` naming the file and the key.
     """
     base = Path(path).parent if base is None else Path(base)
+    spec = _check(path, TRANSFORM_SPEC, spec, key)
     if isinstance(spec, str):
         spec, file_key = {"file": spec}, key
     else:
-        spec, file_key = _mapping(path, key, spec, TRANSFORM_KEYS), _join(key, "file")
+        file_key = _join(key, "file")
     inverse = spec.get("inverse", False)
-    if not isinstance(inverse, bool):
-        raise ConfigError(path, _join(key, "inverse"), f"expected true or false, got {_show(inverse)}")
     if "file" in spec:
         extra = [k for k in spec if k not in ("file", "inverse")]
         if extra:
@@ -296,7 +286,6 @@ def read_transform_spec(path, key, spec, base=None, allow_affine=False):
 
 
 def _transform_file(path, key, name, base):
-    _string(path, key, name, what="a file path")
     p = Path(name).expanduser()
     full = p if p.is_absolute() else base / p
     if not full.is_file():
@@ -313,17 +302,16 @@ def _transform_inline(path, key, spec):
     has_pose = "translation" in spec or "quaternion_xyzw" in spec
     if has_matrix == has_pose:
         raise ConfigError(path, key, "give one of: a file path, 'file', 'matrix', or 'translation'/'quaternion_xyzw'")
-    units = _choice(path, _join(key, "units"), spec.get("units", "m"), tuple(UNIT_SCALE))
-    ttype = _choice(path, _join(key, "transform_type"), spec.get("transform_type", "rigid"),
-                    ("rigid", "similarity", "affine"))
+    units = spec.get("units", "m")
+    ttype = spec.get("transform_type", "rigid")
     if has_matrix:
-        M = _array(path, _join(key, "matrix"), spec["matrix"], (4, 4))
+        M = spec["matrix"].copy()
         where = _join(key, "matrix")
     else:
         if ttype != "rigid":
             raise ConfigError(path, _join(key, "transform_type"), "translation/quaternion_xyzw give a rigid transform")
-        t = _array(path, _join(key, "translation"), spec.get("translation", [0.0, 0.0, 0.0]), (3,))
-        q = _array(path, _join(key, "quaternion_xyzw"), spec.get("quaternion_xyzw", [0.0, 0.0, 0.0, 1.0]), (4,))
+        t = spec.get("translation", np.zeros(3))
+        q = spec.get("quaternion_xyzw", np.array([0.0, 0.0, 0.0, 1.0]))
         try:
             M = geometry.pose_to_transform(t, q)
         except GeometryError as e:
@@ -358,11 +346,8 @@ def _invert(path, key, M, ttype):
 
 # --------------------------------------------------------------------------- objects
 def _object(path, key, name, doc, world, scale, namespace):
-    _string(path, key, name, NAME_RE, "an AMBF object name (letters, digits, '_', '/')")
-    doc = _mapping(path, key, doc, OBJECT_KEYS)
-    if "kind" not in doc:
-        raise ConfigError(path, key, f"missing key 'kind' ({' or '.join(KINDS)})")
-    kind = _choice(path, _join(key, "kind"), doc["kind"], KINDS)
+    """One checked ``objects.<name>`` entry (``doc`` has passed :data:`OBJECT_SPEC`)."""
+    kind = doc["kind"]
     if ("topic" in doc) == ("pose" in doc):
         raise ConfigError(path, key, "give exactly one of 'topic' (a tracked object) and 'pose' (a fixed object)")
     if "pose" in doc and "type" in doc:
@@ -376,20 +361,18 @@ def _object(path, key, name, doc, world, scale, namespace):
             s = read_transform_spec(path, _join(key, link), doc[link], allow_affine=(link == "T_pre"))
             specs[link], sources[link] = s.matrix, s.source
     T_post = specs.get("T_post", np.eye(4))
-    if kind == "camera" and _choice(path, _join(key, "optical_frame"), doc.get("optical_frame", "opencv"),
-                                    OPTICAL_FRAMES) == "opencv":
+    if kind == "camera" and doc.get("optical_frame", "opencv") == "opencv":
         T_post = T_post @ T_OPENCV_AMBFCAM
     try:
         chain = make_chain(world, scale, specs.get("T_pre"), T_post)
     except GeometryError as e:
         raise ConfigError(path, key, str(e)) from None
     default_cmd = f"{namespace}{'cameras/' if kind == 'camera' else ''}{name}/Command"
-    command_topic = _string(path, _join(key, "command_topic"), doc.get("command_topic", default_cmd), TOPIC_RE,
-                            "a ROS topic name")
-    tf_frame = _string(path, _join(key, "tf_frame"), doc.get("tf_frame", name), TOPIC_RE, "a frame name")
+    command_topic = _check(path, _TOPIC, doc.get("command_topic", default_cmd), _join(key, "command_topic"))
+    tf_frame = _check(path, String(TOPIC_RE, "a frame name"), doc.get("tf_frame", name), _join(key, "tf_frame"))
     if "topic" in doc:
-        topic = _string(path, _join(key, "topic"), doc["topic"], TOPIC_RE, "a ROS topic name")
-        input_type = _choice(path, _join(key, "type"), doc.get("type", "PoseStamped"), INPUT_TYPES)
+        topic = doc["topic"]
+        input_type = doc.get("type", "PoseStamped")
         fixed_pose = None
     else:
         topic = input_type = None
@@ -399,14 +382,10 @@ def _object(path, key, name, doc, world, scale, namespace):
 
 
 def _tf_parent(path, value):
-    if value is None or value is False:
+    """The tf parent frame of a checked ``tf`` value (False: no tf)."""
+    if value is False:
         return None
-    if value is True:
-        parent = TF_DEFAULT_PARENT
-    else:
-        doc = _mapping(path, "tf", value, TF_KEYS)
-        parent = _string(path, "tf.parent_frame", doc.get("parent_frame", TF_DEFAULT_PARENT), TOPIC_RE,
-                         "a frame name")
+    parent = TF_DEFAULT_PARENT if value is True else value.get("parent_frame", TF_DEFAULT_PARENT)
     if not tf_available():
         raise ConfigError(path, "tf", "broadcasting on /tf needs tf2_msgs (Debian package python3-tf2-msgs), "
                                       "which is not installed; install it or set tf: false")
@@ -426,23 +405,19 @@ def load_scene(path):
         where = f"{path}:{e.line}" if e.line is not None else str(path)
         text = str(e)
         raise ConfigError(where, None, text[len(where) + 2:] if text.startswith(where + ": ") else text) from None
-    _mapping(path, "", doc, TOP_KEYS)
-    world_doc = _mapping(path, "world", doc.get("world") or {}, WORLD_KEYS)
+    for key in ("world", "tf"):                    # `world:` / `tf:` left empty mean their defaults
+        if key in doc and doc[key] is None:
+            del doc[key]
+    doc = _check(path, SCENE_SPEC, doc)
+    world_doc = doc["world"]
     W = np.eye(4)
     if "T_world_tracker" in world_doc:
         W = read_transform_spec(path, "world.T_world_tracker", world_doc["T_world_tracker"]).matrix
-    scale = _number(path, "world.scale", world_doc.get("scale", 1.0), minimum=0.0)
-    values = {k: doc.get(k, v) for k, v in DEFAULTS.items()}
-    rates = {k: _number(path, k, values[k], minimum=0.0, strict=(k != "log_period_s"))
-             for k in ("rate_hz", "status_rate_hz", "log_period_s", "quaternion_tolerance")}
-    namespace = _string(path, "namespace", values["namespace"], NAMESPACE_RE,
-                        "a namespace that starts and ends with '/' (e.g. /ambf/env/)")
-    tf_parent = _tf_parent(path, doc.get("tf"))
-    if "objects" not in doc:
-        raise ConfigError(path, None, "missing key 'objects' (AMBF object name → kind, topic or pose, ...)")
+    scale = world_doc.get("scale", 1.0)
+    rates = {k: doc[k] for k in ("rate_hz", "status_rate_hz", "log_period_s", "quaternion_tolerance")}
+    namespace = doc["namespace"]
+    tf_parent = _tf_parent(path, doc["tf"])
     objects_doc = doc["objects"]
-    if not isinstance(objects_doc, dict) or not objects_doc:
-        raise ConfigError(path, "objects", f"expected a non-empty mapping of AMBF objects, got {_show(objects_doc)}")
     objects = tuple(_object(path, f"objects.{name}", name, o, W, scale, namespace) for name, o in objects_doc.items())
     _check_unique(path, objects)
     return SceneConfig(path=str(path), objects=objects, rate_hz=rates["rate_hz"],

@@ -99,7 +99,7 @@ def replay_schedule(trajectories, hide=None, names=None):
     """Merge pose streams into one publication schedule.
 
     trajectories: list of :class:`pipelines.io.PoseTrajectory` (times (n,) seconds, 0 = hidden
-    sample, as :func:`pipelines.sync.read_tracker_tum` keeps them; T (n, 4, 4) metres), one per
+    sample, as ``pipelines.io.read_tum(path, keep_hidden=True)`` keeps them; T (n, 4, 4) metres), one per
     topic. hide: list of (start_s, end_s) intervals, seconds after the first visible stamp of all
     files (recorded time), during which every sample is published as hidden. names: labels for
     messages (default "stream i").
@@ -183,10 +183,10 @@ def replay_files(tum_paths, topics, rate=1.0, loop=False, frame_id="tracker", hi
     Returns :class:`ReplayResult` (and prints it). Raises PluginError if the files and topics do
     not pair up, a file cannot be paced, or no ROS master answers.
     """
-    from pipelines.sync import read_tracker_tum
+    from pipelines.io import read_tum
     out = out or sys.stdout
     _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers)
-    trajectories = [read_tracker_tum(p) for p in tum_paths]
+    trajectories = [read_tum(p, keep_hidden=True) for p in tum_paths]
     schedule = replay_schedule(trajectories, hide=hide, names=[str(p) for p in tum_paths])
     t_xyz, q_xyzw = geometry.transform_to_pose(schedule.T)
 

@@ -341,6 +341,23 @@ def pivot_outlier_section(args, pivot_calibration):
           f"{np.mean(robust / lsq <= 1.5) * 100:.0f} % of trials ≤ 1.5×)\n")
 
 
+def _read_all_pivot_poses(path, read_pivot_poses):
+    """The poses of a pivot TUM, all of them: pivot_sksurgery is stamped t = index × 0.01 s from
+    0, and a stamp of 0 means "not visible" (pipelines.io.tum), so its stamps are moved to start
+    at 1 s (as the LCSR recordings are stamped) before reading; the scikit-surgery figures are
+    for all 57 poses."""
+    import tempfile
+    from pathlib import Path
+    lines = Path(path).read_text().splitlines()
+    if not any(ln.split()[:1] == ["0.000000"] for ln in lines if not ln.startswith("#")):
+        return read_pivot_poses(path).T
+    with tempfile.TemporaryDirectory() as d:
+        out = [ln if ln.startswith("#") or not ln.split() else
+               " ".join([f"{float(ln.split()[0]) + 1.0:.6f}"] + ln.split()[1:]) for ln in lines]
+        (Path(d) / "poses.tum").write_text("\n".join(out) + "\n")
+        return read_pivot_poses(Path(d) / "poses.tum").T
+
+
 def pivot_real_section(pivot_calibration):
     """The real recordings of ../shared/data: residuals over the inliers and over all poses (mm)."""
     from pathlib import Path
@@ -358,7 +375,7 @@ def pivot_real_section(pivot_calibration):
           "| threshold mm | ms |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     for name, path in files.items():
-        T = read_pivot_poses(path).T
+        T = _read_all_pivot_poses(path, read_pivot_poses)
         for label, kw in (("robust (default)", {}), ("ransac 4 mm", dict(method="ransac")),
                           ("ransac 1 mm", dict(method="ransac", threshold_mm=1.0)),
                           ("algebraic", dict(method="algebraic"))):

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Training-set packager and loader speed, on realistic frames.
 
-Data: a synthetic session (pipelines.dataset.synthetic) of 100 frames of 640×480: RGB PNGs with
+Data: a synthetic session (pipelines.samples.synthetic_dataset) of 100 frames of 640×480: RGB PNGs with
 the statistics of a camera image (blurred texture, shading, σ = 2 sensor noise), and labels
 of two objects (smooth sphere depth, object masks, occlusions, an untracked frame), made once
 and replayed from memory so the figures are the packager's, not the label renderer's.
@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from pipelines.dataset import FrameDataset, layout, package_session
-from pipelines.dataset.synthetic import sphere_labels, write_synthetic_session
+from pipelines.samples.synthetic_dataset import sphere_labels, write_synthetic_session
 from pipelines.dataset.writer import read_rgb
 from pipelines.session import read_session
 

@@ -2,12 +2,38 @@
 library function and prints what it found; errors caused by input print one line and exit 2."""
 
 import argparse
+import math
 import sys
 import warnings
 from pathlib import Path
 
 from . import __version__
 from .errors import AmbfppError
+
+
+def _number(text, test, expected):
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and test(value)):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    return value
+
+
+def _finite(text):
+    """argparse type: a finite number (NaN and infinity refused)."""
+    return _number(text, lambda v: True, "a finite number")
+
+
+def _positive(text):
+    """argparse type: a finite number > 0."""
+    return _number(text, lambda v: v > 0, "a finite number > 0")
+
+
+def _non_negative(text):
+    """argparse type: a finite number >= 0."""
+    return _number(text, lambda v: v >= 0, "a finite number >= 0")
 
 
 def _register_points(args):
@@ -72,6 +98,8 @@ def _calibrate_pivot(args):
         print(f"skipped {poses.n_skipped} line(s) that are not valid poses:")
         for line, reason in poses.skipped[:10]:
             print(f"  {args.poses}:{line}: {reason}")
+    if poses.n_hidden:
+        print(f"left out {poses.n_hidden} line(s) stamped 0 (tool not visible)")
     res = pivot_calibration(poses.T, method=args.method, threshold_mm=args.threshold_mm, seed=args.seed,
                             inlier_quantile=args.inlier_quantile)
     path = write_transform_yaml(args.output, res.to_record(tool_frame=args.tool_frame, skipped_lines=poses.n_skipped))
@@ -196,8 +224,9 @@ def _render(args):
 
 def _package(args):
     from .dataset.writer import package_session
+    from .render import session_labels
     res = package_session(args.session, args.output, compression=args.compression, shard_frames=args.shard_frames,
-                          resume=args.resume, labels=args.backend, progress=not args.no_progress)
+                          resume=args.resume, labels=session_labels(args.backend), progress=not args.no_progress)
     print(res.summary())
 
 
@@ -220,11 +249,6 @@ def _dataset_export_bop(args):
     print(res.summary())
 
 
-def _demo(args):
-    from .demo import main_text, run_demo
-    print(main_text(run_demo(args.out, session_dir=args.session, echo=lambda m: print(m, flush=True))))
-
-
 def _group(sub, name, help):
     """A subcommand that holds subcommands of its own."""
     return sub.add_parser(name, help=help).add_subparsers(dest=f"{name}_command", required=True, metavar="SUBCOMMAND")
@@ -233,7 +257,8 @@ def _group(sub, name, help):
 def _add_extensions(sub):
     """Subcommands that other packages of the distribution add (entry points of group
     ``ambfpp.commands``: a function taking the subparsers object), e.g. ``ambf_plugin``'s
-    ``plugin`` and ``replay``. pipelines itself never imports them."""
+    ``plugin`` and ``replay``, and ``demo`` (:mod:`pipelines.samples.cli`). The core never imports
+    them."""
     from importlib.metadata import entry_points
     for ep in sorted(entry_points(group="ambfpp.commands"), key=lambda e: e.name):
         ep.load()(sub)
@@ -272,8 +297,8 @@ def build_parser():
     ph.add_argument("--landmarks", help="paired-point CSV: src = mesh, dst = tracker (a start; default: "
                     "multi-start search over rotations)")
     ph.add_argument("--n-starts", type=int, default=64, help="rotations tried without landmarks (default 64)")
-    ph.add_argument("--inlier-threshold-mm", type=float, default=1.0, help="inlier distance (default 1 mm)")
-    ph.add_argument("--tip-radius-mm", type=float, default=0.0, help="ball-tip radius of the pointer (default 0)")
+    ph.add_argument("--inlier-threshold-mm", type=_positive, default=1.0, help="inlier distance (default 1 mm)")
+    ph.add_argument("--tip-radius-mm", type=_non_negative, default=0.0, help="ball-tip radius of the pointer (default 0)")
     ph.add_argument("-o", "--output", required=True, help="transform YAML T_tracker_phantom to write")
     ph.set_defaults(func=_register_phantom)
 
@@ -281,7 +306,7 @@ def build_parser():
     dg.add_argument("pointer", help="TUM file of T_tracker_pointer (stamp-0 lines = hidden)")
     dg.add_argument("--tip", required=True, help="pivot result YAML (calibrate pivot): the tip in the pointer frame")
     dg.add_argument("--reference", help="TUM of the object's reference marker: points in its frame (default: tracker)")
-    dg.add_argument("--max-dt-ms", type=float, default=2.0, help="pointer/reference stamp pairing window (default 2 ms)")
+    dg.add_argument("--max-dt-ms", type=_positive, default=2.0, help="pointer/reference stamp pairing window (default 2 ms)")
     dg.add_argument("--windows", help="CSV t_start,t_end[,name]: keep the points inside (no name) or one mean "
                     "point per named window (landmark touches)")
     dg.add_argument("--model-points", help="with named windows: CSV name,x,y,z of the landmarks on the mesh; writes "
@@ -295,9 +320,9 @@ def build_parser():
     piv.add_argument("--method", choices=["robust", "algebraic", "sphere", "ransac"], default="robust",
                      help="robust (default: outliers beyond k·σ̂, the noise σ̂ estimated from the poses), algebraic "
                           "(least squares), sphere, ransac (fixed threshold)")
-    piv.add_argument("--threshold-mm", type=float, default=None,
+    piv.add_argument("--threshold-mm", type=_positive, default=None,
                      help="fixed inlier distance, mm: overrides the robust method's k·σ̂; RANSAC's (default 4 mm)")
-    piv.add_argument("--inlier-quantile", type=float, default=0.975,
+    piv.add_argument("--inlier-quantile", type=_finite, default=0.975,
                      help="robust: χ²₃ probability that sets k (default 0.975, k = 3.06: 2.5 %% of clean poses fall "
                           "out)")
     piv.add_argument("--seed", type=int, default=0, help="seed of the robust / RANSAC minimal samples (default 0)")
@@ -323,7 +348,7 @@ def build_parser():
                          "a board), target_cam (a tracker sees a marker); auto (default) picks the better fit")
     he.add_argument("--compare", action="store_true", help="also run every other method, OpenCV's included, and "
                     "list their residuals over all poses in the same frame")
-    he.add_argument("--tolerance-s", type=float, default=0.005, help="largest stamp difference of a pair (default 5 ms)")
+    he.add_argument("--tolerance-s", type=_positive, default=0.005, help="largest stamp difference of a pair (default 5 ms)")
     he.add_argument("--invert-eye", action="store_true", help="EYE holds T_target_cam (invert it)")
     he.add_argument("--invert-hand", action="store_true", help="HAND holds T_hand_base (invert it)")
     he.add_argument("--seed", type=int, default=0, help="seed of ml's random subset starts (default 0)")
@@ -349,7 +374,7 @@ def build_parser():
                        "lower held-out error); default: the board YAML's")
         p.add_argument("--optimize-target", action="store_true", help="also optimise the board geometry "
                        "(cv2.calibrateCameraRO)")
-        p.add_argument("--reject-k", type=float, help="reject views whose RMS exceeds K × the median, recalibrate")
+        p.add_argument("--reject-k", type=_positive, help="reject views whose RMS exceeds K × the median, recalibrate")
         p.add_argument("--step", type=int, default=1, help="use every STEP-th image or message (default 1)")
         p.add_argument("--out", required=True, help="output folder (YAMLs, report, overlays)")
 
@@ -364,16 +389,16 @@ def build_parser():
     st.add_argument("sources", nargs="+", metavar="SOURCE", help="LEFT_DIR RIGHT_DIR, or one .bag")
     st.add_argument("--left-topic", help="left image topic (bag)")
     st.add_argument("--right-topic", help="right image topic (bag)")
-    st.add_argument("--max-dt", type=float, default=0.005, help="bag pairs: largest stamp difference (default 5 ms)")
+    st.add_argument("--max-dt", type=_positive, default=0.005, help="bag pairs: largest stamp difference (default 5 ms)")
     st.add_argument("--refine-intrinsics", action="store_true", help="refine the intrinsics in stereoCalibrate")
-    st.add_argument("--alpha", type=float, default=-1.0, help="stereoRectify alpha (default -1, OpenCV's)")
+    st.add_argument("--alpha", type=_finite, default=-1.0, help="stereoRectify alpha (default -1, OpenCV's)")
     camera_options(st)
     st.set_defaults(func=_calibrate_stereo)
 
     asub = _group(sub, "analyze", "error analysis of calibrated chains")
     ch = asub.add_parser("chain", help="first-order and Monte-Carlo uncertainty of a transform chain")
     ch.add_argument("chain", help="chain YAML (links: transform YAML files or inline matrices, with σ)")
-    ch.add_argument("--target", type=float, nargs=3, metavar=("X", "Y", "Z"),
+    ch.add_argument("--target", type=_finite, nargs=3, metavar=("X", "Y", "Z"),
                     help="target point in the last frame, metres (default: the chain file's)")
     ch.add_argument("--samples", type=int, default=5000, help="Monte-Carlo samples (default 5000)")
     ch.add_argument("--seed", type=int, default=0)
@@ -382,10 +407,10 @@ def build_parser():
 
     ta = asub.add_parser("tracker-accuracy", help="steps of a marker moved by a micrometer stage")
     ta.add_argument("poses", help="TUM file of the marker's poses")
-    ta.add_argument("--step-mm", type=float, default=5.0, help="commanded step (default 5 mm)")
-    ta.add_argument("--velocity-threshold-mm-s", type=float, default=0.5,
+    ta.add_argument("--step-mm", type=_positive, default=5.0, help="commanded step (default 5 mm)")
+    ta.add_argument("--velocity-threshold-mm-s", type=_positive, default=0.5,
                     help="speed below which the marker counts as still (default 0.5 mm/s)")
-    ta.add_argument("--min-segment-s", type=float, default=0.5, help="shortest still segment (default 0.5 s)")
+    ta.add_argument("--min-segment-s", type=_positive, default=0.5, help="shortest still segment (default 0.5 s)")
     ta.add_argument("--out", required=True, help="folder for tracker_accuracy.md/.json/.png")
     ta.set_defaults(func=_analyze_tracker_accuracy)
 
@@ -404,8 +429,8 @@ def build_parser():
     se = ssub.add_parser("estimate", help="time offset by cross-correlating angular speeds")
     se.add_argument("tracker", help="TUM file of the tracker's poses")
     se.add_argument("video", help="TUM file of the video-derived poses (target pose per frame, by PnP)")
-    se.add_argument("--max-offset-s", type=float, default=0.5, help="lag window ± (default 0.5 s)")
-    se.add_argument("--min-overlap-s", type=float, default=5.0,
+    se.add_argument("--max-offset-s", type=_positive, default=0.5, help="lag window ± (default 0.5 s)")
+    se.add_argument("--min-overlap-s", type=_positive, default=5.0,
                     help="shortest overlap of the two streams a lag may rest on (default 5 s)")
     se.add_argument("--plot", help="PNG of the correlation and the aligned speeds")
     se.add_argument("-o", "--output", help="YAML with offset_s (and its 1σ, peak correlation) to write")
@@ -413,8 +438,8 @@ def build_parser():
     sp = ssub.add_parser("pair", help="the tracker pose (slerp) at every frame time + offset")
     sp.add_argument("tracker", help="TUM file of the tracker's poses (stamp-0 lines = hidden)")
     sp.add_argument("frames", help="CSV with a frame_time column (or one time per line)")
-    sp.add_argument("--offset-s", type=float, required=True, help="from 'sync estimate': tracker time = frame time + offset")
-    sp.add_argument("--max-gap-s", type=float, default=None, help="largest tracker gap bridged (default 2.5 samples)")
+    sp.add_argument("--offset-s", type=_finite, required=True, help="from 'sync estimate': tracker time = frame time + offset")
+    sp.add_argument("--max-gap-s", type=_positive, default=None, help="largest tracker gap bridged (default 2.5 samples)")
     sp.add_argument("-o", "--output", required=True, help="TUM of paired poses at the frame times")
     sp.add_argument("--index", required=True, help="frame index CSV (frame_index, frame_time, tracker_time, status)")
     sp.set_defaults(func=_sync_pair)
@@ -423,12 +448,12 @@ def build_parser():
     de = vsub.add_parser("deinterlace", help="detect interlacing and deinterlace by line interpolation")
     de.add_argument("source", help="image folder, video file, or .bag (with --topic)")
     de.add_argument("--topic", help="image topic when SOURCE is a bag")
-    de.add_argument("--fps", type=float, help="frame rate (default: the video's, else 30)")
+    de.add_argument("--fps", type=_positive, help="frame rate (default: the video's, else 30)")
     de.add_argument("--keep", choices=["top", "bottom"], default="top", help="field to keep (default top: even lines)")
     de.add_argument("--split-fields", action="store_true", help="write both fields as frames at their own times")
     de.add_argument("--bottom-first", action="store_true", help="the bottom field is exposed first")
     de.add_argument("--detect-only", action="store_true", help="only report per-frame verdicts")
-    de.add_argument("--threshold", type=float, default=1.5, help="comb ratio above which a frame is interlaced")
+    de.add_argument("--threshold", type=_positive, default=1.5, help="comb ratio above which a frame is interlaced")
     de.add_argument("--out", required=True, help="output folder")
     de.set_defaults(func=_video_deinterlace)
 
@@ -436,7 +461,7 @@ def build_parser():
     bp.add_argument("source", help="frames CSV (file,frame_time) or a folder of images")
     bp.add_argument("--camera", required=True, help="camera YAML")
     bp.add_argument("--board", required=True, help="board YAML")
-    bp.add_argument("--fps", type=float, default=30.0, help="frame rate for a folder (time = index / fps)")
+    bp.add_argument("--fps", type=_positive, default=30.0, help="frame rate for a folder (time = index / fps)")
     bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
     bp.set_defaults(func=_video_board_poses)
 
@@ -486,15 +511,10 @@ def build_parser():
     db.add_argument("--camera", help="camera key (default: all)")
     db.add_argument("--split", default="train", help="split name (default train)")
     db.add_argument("--format", choices=["png", "jpg"], default="png", help="rgb image format")
-    db.add_argument("--depth-scale", type=float, default=0.1, help="mm per depth PNG unit (default 0.1)")
+    db.add_argument("--depth-scale", type=_positive, default=0.1, help="mm per depth PNG unit (default 0.1)")
     db.set_defaults(func=_dataset_export_bop)
 
     _add_extensions(sub)
-
-    demo = sub.add_parser("demo", help="the whole chain on the sample rig session, with a report against ground truth")
-    demo.add_argument("--out", default="out/demo", help="report folder, replaced (default: out/demo)")
-    demo.add_argument("--session", help="a sample session folder (default: the cached one, made on first use)")
-    demo.set_defaults(func=_demo)
     return p
 
 

@@ -53,3 +53,8 @@ class RenderError(AmbfppError):
 class DatasetError(AmbfppError):
     """A training set that cannot be written, read or exported as asked (unknown compression, a
     partial file from another session, a missing camera, a damaged or foreign HDF5 file)."""
+
+
+class VideoError(AmbfppError):
+    """Video input that cannot be read or processed (unreadable frames, fields of different
+    shapes, a bag without the image topic asked for)."""

@@ -39,27 +39,50 @@ Spec YAML (paths relative to its folder)::
       phantom: {mesh: ..., units: mm, id: 2, marker: tracker/Phantom.tum, marker_to_object: reg/T.yaml}
       table: {mesh: ..., id: 3, fixed: calib/T_tracker_table.yaml}
 
+Camera keys and object names become file names (``poses/<camera>_<object>.tum``) and, through
+session.yaml, mask folders and dataset groups: they must be plain names (letters, digits, ``_``,
+``.``, ``-``; never a path). The spec is checked declaratively (:data:`BUILD_SPEC`, with
+:mod:`pipelines.io.spec`) before anything is read or written.
+
 ``static: true`` is for a microscope on a stand: averaging its N marker samples divides the
 tracker's rotation noise, which a 250 mm working distance turns into the largest translation
 error at the objects, by √N (``analyze chain`` shows the shares).
 """
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from . import geometry
-from .errors import FileFormatError
-from .io import atomic_write, read_camera_yaml, read_transform_yaml, read_yaml_mapping, write_tum
-from .session import _path, _unknown
+from .io import UNIT_SCALE, read_camera_yaml, read_transform_yaml, write_session_yaml, write_tum
+from .io.base import MAX_ABS_COORDINATE_M
+from .io.spec import (Array, Bool, Choice, Integer, Key, MapOf, Mapping, Name, Number, SpecError, String, load_yaml,
+                      resolve_file, spec_error)
 
-TOP_KEYS = {"name", "offset_s", "max_gap_s", "rig", "cameras", "stereo", "objects"}
-RIG_KEYS = {"marker", "hand_eye", "static"}
-CAMERA_KEYS = {"camera", "frames", "T_rig_camera", "rectified"}
-OBJECT_KEYS = {"mesh", "units", "id", "keypoints", "marker", "marker_to_object", "fixed"}
+_FILE = String(what="a file path", nonempty=True)
+RIG_SPEC = Mapping({"marker": Key(_FILE, required=True, what="the rig marker's TUM"),
+                    "hand_eye": Key(_FILE, required=True, what="the hand-eye transform YAML"),
+                    "static": Key(Bool(), default=False)})
+CAMERA_SPEC = Mapping({"camera": Key(_FILE, required=True), "frames": Key(_FILE, required=True),
+                       "T_rig_camera": _FILE, "rectified": Key(Bool(), default=False)})
+OBJECT_SPEC = Mapping({"mesh": Key(_FILE, required=True), "units": Key(Choice(*UNIT_SCALE), default="m"),
+                       "id": Key(Integer(1, 65535), required=True, what="the mask id, 1…65535"),
+                       "keypoints": Key(MapOf(Array((3,), limit=MAX_ABS_COORDINATE_M),
+                                              key=String(what="a keypoint name", nonempty=True),
+                                              what="a mapping name → [x, y, z] in metres"), default={}),
+                       "marker": _FILE, "marker_to_object": _FILE, "fixed": _FILE})
+#: the declarative spec of a session build spec (module docstring)
+BUILD_SPEC = Mapping({"name": String(what="a session name"),
+                      "offset_s": Key(Number(), required=True, what="tracker time = frame time + offset_s"),
+                      "max_gap_s": Number(minimum=0.0),
+                      "rig": Key(RIG_SPEC, required=True),
+                      "cameras": Key(MapOf(CAMERA_SPEC, key=Name("camera key"), min_size=1,
+                                           what="a mapping camera key → camera"), required=True),
+                      "stereo": _FILE,
+                      "objects": Key(MapOf(OBJECT_SPEC, key=Name("object name"), min_size=1,
+                                           what="a mapping object name → object"), required=True)},
+                     what="a session build spec")
 
 
 @dataclass
@@ -85,12 +108,6 @@ class BuiltSession:
         return "\n".join(lines)
 
 
-def _need(spec_path, doc, key, where):
-    if key not in doc:
-        raise FileFormatError(spec_path, None, f"{where}: missing key '{key}'")
-    return doc[key]
-
-
 def mean_pose(T):
     """Mean of rigid transforms (N, 4, 4): arithmetic mean translation and the quaternion mean
     rotation (:func:`pipelines.geometry.average_quaternions`, Markley et al. 2007). Returns
@@ -113,6 +130,36 @@ def _poses_at(track_path, frame_times, offset_s, max_gap_s):
     return paired.ok, out
 
 
+def read_build_spec(spec_path):
+    """Read and check a session build spec (:data:`BUILD_SPEC`; exactly one of ``marker`` and
+    ``fixed`` per object; unique ids; every file present). Returns (checked spec, file) where
+    ``file(key)`` is the resolved path a key names. Raises FileFormatError naming the spec file,
+    the key and its line."""
+    doc, lines = load_yaml(spec_path, "a session build spec", with_lines=True)
+    try:
+        doc = BUILD_SPEC.check(doc)
+        ids = {}
+        for name, od in doc["objects"].items():
+            if ("marker" in od) == ("fixed" in od):
+                raise SpecError(f"objects.{name}", "give either 'marker' (+ 'marker_to_object') or 'fixed'")
+            if od["id"] in ids:
+                raise SpecError(f"objects.{name}.id", f"expected a unique integer 1…65535, got {od['id']} "
+                                                      f"(already the id of objects.{ids[od['id']]})")
+            ids[od["id"]] = name
+    except SpecError as e:
+        raise spec_error(spec_path, e, lines) from None
+
+    def file(key):
+        node = doc
+        for k in key.split("."):
+            node = node[k]
+        try:
+            return resolve_file(spec_path, key, node)
+        except SpecError as e:
+            raise spec_error(spec_path, e, lines) from None
+    return doc, file
+
+
 def build_session(spec_path, out_dir):
     """Write ``out_dir/session.yaml`` and ``out_dir/poses/<camera>_<object>.tum`` from a spec
     (format in the module docstring). Returns :class:`BuiltSession`. Raises FileFormatError
@@ -120,28 +167,16 @@ def build_session(spec_path, out_dir):
     """
     from .sync.streams import read_frame_times, read_tracker_tum
     spec_path = Path(spec_path)
-    root = spec_path.parent
-    doc = read_yaml_mapping(spec_path, "a session spec")
-    _unknown(spec_path, doc, TOP_KEYS, "spec")
-    offset = _need(spec_path, doc, "offset_s", "spec")
-    if not isinstance(offset, (int, float)) or isinstance(offset, bool) or not np.isfinite(offset):
-        raise FileFormatError(spec_path, None, f"offset_s: expected a number of seconds, got {offset!r}")
-    max_gap = doc.get("max_gap_s")
-    rig = _need(spec_path, doc, "rig", "spec")
-    _unknown(spec_path, rig, RIG_KEYS, "rig")
-    rig_track = _path(spec_path, root, "rig.marker", _need(spec_path, rig, "marker", "rig"))
-    X = read_transform_yaml(_path(spec_path, root, "rig.hand_eye", _need(spec_path, rig, "hand_eye", "rig"))).matrix
-    cams = _need(spec_path, doc, "cameras", "spec")
-    objs = _need(spec_path, doc, "objects", "spec")
-    if not isinstance(cams, dict) or not cams or not isinstance(objs, dict) or not objs:
-        raise FileFormatError(spec_path, None, "cameras and objects: expected non-empty mappings")
+    doc, file = read_build_spec(spec_path)
+    offset, max_gap, rig, cams, objs = doc["offset_s"], doc.get("max_gap_s"), doc["rig"], doc["cameras"], doc["objects"]
+    rig_track = file("rig.marker")
+    X = read_transform_yaml(file("rig.hand_eye")).matrix
     out = Path(out_dir)
-    rel = (lambda p: os.path.relpath(p, out.resolve()))
     static_spread, notes = None, []
     T_rig_static = None
-    if rig.get("static", False):
+    if rig["static"]:
         tr = read_tracker_tum(rig_track)
-        vis = tr.times != 0
+        vis = tr.visible
         T_rig_static, dt, dr = mean_pose(tr.T[vis])
         static_spread = (dt, dr)
         if dt > 1e-3 or dr > np.radians(0.5):
@@ -150,33 +185,28 @@ def build_session(spec_path, out_dir):
     obj_links = {}
     for name, od in objs.items():
         where = f"objects.{name}"
-        _unknown(spec_path, od, OBJECT_KEYS, where)
-        if ("marker" in od) == ("fixed" in od):
-            raise FileFormatError(spec_path, None, f"{where}: give either 'marker' (+ 'marker_to_object') or 'fixed'")
         if "fixed" in od:
-            obj_links[name] = (None, read_transform_yaml(_path(spec_path, root, f"{where}.fixed", od["fixed"])).matrix)
+            obj_links[name] = (None, read_transform_yaml(file(f"{where}.fixed")).matrix)
         else:
-            m2o = od.get("marker_to_object")
-            M = np.eye(4) if m2o is None else read_transform_yaml(_path(spec_path, root, f"{where}.marker_to_object", m2o)).matrix
-            obj_links[name] = (_path(spec_path, root, f"{where}.marker", od["marker"]), M)
-    session = {"name": str(doc.get("name", spec_path.stem)), "cameras": {}, "objects": {}, "poses": {}}
+            M = np.eye(4) if od.get("marker_to_object") is None else \
+                read_transform_yaml(file(f"{where}.marker_to_object")).matrix
+            obj_links[name] = (file(f"{where}.marker"), M)
+    session = {"name": doc.get("name", spec_path.stem), "cameras": {}, "objects": {}, "poses": {}}
     if doc.get("stereo"):
-        session["stereo"] = rel(_path(spec_path, root, "stereo", doc["stereo"]))
+        session["stereo"] = str(file("stereo"))
     for name, od in objs.items():
-        entry = {"mesh": rel(_path(spec_path, root, f"objects.{name}.mesh", _need(spec_path, od, "mesh", f"objects.{name}"))),
-                 "units": od.get("units", "m"), "id": _need(spec_path, od, "id", f"objects.{name}")}
-        if od.get("keypoints"):
+        entry = {"mesh": str(file(f"objects.{name}.mesh")), "units": od["units"], "id": od["id"]}
+        if od["keypoints"]:
             entry["keypoints"] = od["keypoints"]
         session["objects"][name] = entry
     counts, n_frames = {}, {}
     for cam, cd in cams.items():
         where = f"cameras.{cam}"
-        _unknown(spec_path, cd, CAMERA_KEYS, where)
-        cam_yaml = _path(spec_path, root, f"{where}.camera", _need(spec_path, cd, "camera", where))
+        cam_yaml = file(f"{where}.camera")
         read_camera_yaml(cam_yaml)                                   # fail here, not in render
-        frames_csv = _path(spec_path, root, f"{where}.frames", _need(spec_path, cd, "frames", where))
+        frames_csv = file(f"{where}.frames")
         T_rig_cam = (np.eye(4) if cd.get("T_rig_camera") is None else
-                     read_transform_yaml(_path(spec_path, root, f"{where}.T_rig_camera", cd["T_rig_camera"])).matrix)
+                     read_transform_yaml(file(f"{where}.T_rig_camera")).matrix)
         times = read_frame_times(frames_csv).times
         n_frames[cam] = len(times)
         if T_rig_static is not None:
@@ -185,8 +215,7 @@ def build_session(spec_path, out_dir):
             ok_rig, T_rig = _poses_at(rig_track, times, offset, max_gap)
         T_cam_tracker = np.full((len(times), 4, 4), np.nan)
         T_cam_tracker[ok_rig] = geometry.invert_transform(T_rig[ok_rig] @ X @ T_rig_cam)
-        session["cameras"][cam] = {"camera": rel(cam_yaml), "frames": rel(frames_csv),
-                                   "rectified": bool(cd.get("rectified", False))}
+        session["cameras"][cam] = {"camera": str(cam_yaml), "frames": str(frames_csv), "rectified": cd["rectified"]}
         session["poses"][cam] = {}
         for name, (track, M) in obj_links.items():
             if track is None:
@@ -198,7 +227,7 @@ def build_session(spec_path, out_dir):
             T = T_cam_tracker[ok] @ T_obj[ok]
             path = write_tum(out / "poses" / f"{cam}_{name}.tum", times[ok], T,
                              comment=f"T_{cam}_{name} at the frame times of {frames_csv.name} (ambfpp session build)")
-            session["poses"][cam][name] = rel(path)
+            session["poses"][cam][name] = str(path.resolve())
             counts[(cam, name)] = int(ok.sum())
-    path = atomic_write(out / "session.yaml", yaml.safe_dump(session, sort_keys=False))
+    path = write_session_yaml(out / "session.yaml", session)
     return BuiltSession(path, counts, n_frames, static_spread, notes)

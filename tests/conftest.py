@@ -21,6 +21,33 @@ def shared_data():
     return SHARED_DATA
 
 
+def shifted_tum_copy(src, dst, offset_s=1.0):
+    """Copy a TUM file with every stamp moved by ``offset_s`` seconds; returns ``dst``.
+
+    The real pointer poses of ``pivot_sksurgery/poses.tum`` are stamped t = index × 0.01 s from
+    0, and a stamp of 0 means "tool not visible" (the stamp-0 rule of pipelines.io.tum): read as
+    they are, they give 56 visible poses. Their converter's zero start means nothing (the source
+    has no times), so the tests that compare with scikit-surgery's figures on all 57 poses read
+    them with stamps from 1 s, as the LCSR recordings are stamped."""
+    out = []
+    for line in Path(src).read_text().splitlines():
+        fields = line.split()
+        if fields and not line.lstrip().startswith("#"):
+            line = " ".join([f"{float(fields[0]) + offset_s:.6f}"] + fields[1:])
+        out.append(line)
+    Path(dst).write_text("\n".join(out) + "\n")
+    return Path(dst)
+
+
+@pytest.fixture
+def sksurgery_tum(shared_data, tmp_path_factory):
+    """``pivot_sksurgery/poses.tum`` with its stamps from 1 s (:func:`shifted_tum_copy`): 57 visible poses."""
+    src = shared_data / "pivot_sksurgery" / "poses.tum"
+    if not src.is_file():
+        pytest.skip(f"real pivot recording {src} is absent")
+    return shifted_tum_copy(src, tmp_path_factory.mktemp("sksurgery") / "poses.tum")
+
+
 def random_rotation(rng):
     """A uniformly random rotation matrix (scipy only: independent of the code under test)."""
     from scipy.spatial.transform import Rotation

@@ -79,8 +79,9 @@ def test_reads_a_file_written_by_ros(tmp_path):
 
 @pytest.mark.parametrize("old, new, message", [
     ("image_width: 640\n", "", "missing key\\(s\\) image_width"),
-    ("  cols: 5\n  data: [-0.36, 0.11, 0.002, -0.001, 0]", "  cols: 4\n  data: [-0.36, 0.11, 0.002, -0.001]",
-     "plumb_bob has 5 coefficients, got 4"),
+    ("  cols: 5\n  data: [-0.36, 0.11, 0.002, -0.001, 0]", "  cols: 3\n  data: [-0.36, 0.11, 0.002]",
+     "plumb_bob has 4, 5 or 8 coefficients, got 3"),
+    ("distortion_model: plumb_bob", "distortion_model: equidistant", "equidistant \\(fisheye\\) distortion is not supported"),
     ("distortion_model: plumb_bob", "distortion_model: fisheye62", "distortion_model: expected one of"),
     ("  rows: 3\n  cols: 4\n  data: [430.2", "  rows: 3\n  cols: 3\n  data: [430.2", "projection_matrix: expected 3×4, got 3×3"),
     ("data: [1, 0, 0, 0, 1, 0, 0, 0, 1]", "data: [1, 0, 0, 0, 1, 0, 0, 0, -1]", "determinant is negative"),

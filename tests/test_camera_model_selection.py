@@ -14,7 +14,7 @@ from pipelines.camera.calibrate import (CalibrationOptions, calibrate_camera, ca
                                         calibrate_stereo_pair, select_simplest)
 from pipelines.camera.detect import Detection, DetectionSet
 from pipelines.errors import CameraError
-from pipelines.io import read_camera_yaml
+from pipelines.io import read_camera_yaml, read_stereo_yaml
 
 cv2 = pytest.importorskip("cv2")
 
@@ -77,7 +77,7 @@ def test_narrow_field_choice_is_reported(microscope):
     assert report["options"]["k_coefficients"] == "auto" and report["detector_selection"] is None
     md = (out / "report.md").read_text()
     assert "| k | held-out RMS (px) |" in md and "k3 = -2.5" in md
-    doc = yaml.safe_load((out / "stereo.yaml").read_text())
+    doc = read_stereo_yaml(out / "stereo.yaml")          # an OpenCV-readable file (!!opencv-matrix)
     assert doc["intrinsics"]["right"]["k_coefficients"] == 1
     assert doc["intrinsics"]["left"]["principal_point_sigma_px"] == pytest.approx(list(res.left.principal_point_sigma))
     assert read_camera_yaml(out / "left.yaml").dist[[1, 4]].tolist() == [0.0, 0.0]

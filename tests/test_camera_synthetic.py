@@ -34,12 +34,15 @@ def test_board_yaml_round_trip_in_mm(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 2\nunits: inch\n", "units: expected one of"),
     ("type: chessboard\ninner_corners: [9]\nsquare_size: 2\nunits: mm\n", "inner_corners: expected \\[cols, rows\\]"),
-    ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 2\nunits: mm\nmarker_size: 1\n", "unknown key\\(s\\) for a chessboard: marker_size"),
+    ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 2\nunits: mm\nmarker_size: 1\n", "marker_size: unknown key \\(expected one of type, inner_corners"),
     ("type: charuco\nsquares: [5, 4]\nsquare_size: 2\nmarker_size: 2.5\nunits: mm\ndictionary: DICT_4X4_50\n", "marker_size must be in"),
-    ("type: charuco\nsquares: [5, 4]\nsquare_size: 2\nunits: mm\n", "missing key\\(s\\) dictionary, marker_size"),
+    ("type: charuco\nsquares: [5, 4]\nsquare_size: 2\nunits: mm\n", "missing key 'marker_size'"),
     ("type: circles\n", "type: expected one of"),
+    ("type: chessboard\ninner_corners: [9, 1]\nsquare_size: 2\nunits: mm\n", "b.yaml:2: inner_corners\\[1\\]: must be >= 2"),
+    ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: .nan\nunits: mm\n", "square_size: expected a finite number"),
+    ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: 2\nunits: mm\nsubpix_window: 0\n", "subpix_window: must be >= 1"),
     ("- just a list\n", "expected a mapping with type"),
-    ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: -1\nunits: mm\n", "square_size must be positive"),
+    ("type: chessboard\ninner_corners: [9, 6]\nsquare_size: -1\nunits: mm\n", "square_size: must be > 0, got -1"),
 ])
 def test_board_yaml_errors_say_what_is_wrong(tmp_path, text, message):
     (tmp_path / "b.yaml").write_text(text)

@@ -228,7 +228,7 @@ def test_load_chain_errors_name_the_file_and_the_key(tmp_path, rng, edit, messag
     text = str(e.value)
     assert text.startswith(str(tmp_path / "chain.yaml")) and message in text
     if "file: " in message:
-        assert ("missing.yaml does not exist" in text) or ("broken.yaml: matrix: expected shape (4, 4)" in text)
+        assert ("missing.yaml does not exist" in text) or ("broken.yaml:3: matrix: expected shape (4, 4)" in text)
 
 
 def test_load_chain_rejects_bad_yaml(tmp_path):

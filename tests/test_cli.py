@@ -14,7 +14,7 @@ from pipelines.registration import evaluate_groups, register_affine
 from conftest import REPO
 
 AMBFPP = Path(sys.executable).parent / "ambfpp"
-SAMPLE = REPO / "datasets" / "haptic_tracker" / "pairs.csv"
+SAMPLE = REPO / "pipelines" / "samples" / "data" / "haptic_tracker" / "pairs.csv"
 
 
 def run(*args, ok=True):
@@ -86,7 +86,7 @@ def test_degenerate_points_and_missing_file(tmp_path):
 
 
 def test_haptic_tracker_evaluation(tmp_path):
-    from pipelines.demo import haptic_tracker_evaluation
+    from pipelines.samples.demo import haptic_tracker_evaluation
     text = haptic_tracker_evaluation(tmp_path)
     assert "| affine | 68 |" in text
     assert (tmp_path / "haptic_tracker" / "summary.md").read_text() == text
@@ -94,6 +94,6 @@ def test_haptic_tracker_evaluation(tmp_path):
 
 
 def test_pipelines_never_imports_rospy():
-    code = ("import sys, pipelines.cli, pipelines.registration, pipelines.report, pipelines.demo; "
+    code = ("import sys, pipelines.cli, pipelines.registration, pipelines.report, pipelines.samples.demo; "
             "sys.exit(int(any(m.split('.')[0] in ('rospy', 'genpy', 'roslib') for m in sys.modules)))")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0

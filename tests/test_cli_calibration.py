@@ -10,8 +10,8 @@ from pipelines.io import PointPairs, TransformRecord, read_transform_yaml, write
 from test_cli import run
 
 
-def test_calibrate_pivot_on_real_data(shared_data, tmp_path):
-    tum = shared_data / "pivot_sksurgery" / "poses.tum"
+def test_calibrate_pivot_on_real_data(sksurgery_tum, tmp_path):
+    tum = sksurgery_tum                                     # stamps from 1 s: see conftest.shifted_tum_copy
     p = run("calibrate", "pivot", tum, "--method", "ransac", "--seed", "0", "-o", tmp_path / "tip.yaml")
     assert "tip offset" in p.stdout and "51 of 57 poses" in p.stdout
     rec = read_transform_yaml(tmp_path / "tip.yaml")

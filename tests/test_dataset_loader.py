@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from pipelines.dataset import FRAME_FIELDS, OBJECT_FIELDS, FrameDataset, package_session
-from pipelines.dataset.synthetic import sphere_labels, write_synthetic_session
+from pipelines.samples.synthetic_dataset import sphere_labels, write_synthetic_session
 from pipelines.errors import DatasetError
 
 REPO = Path(__file__).resolve().parents[1]

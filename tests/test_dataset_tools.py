@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipelines.dataset import FrameDataset, dataset_info, export_bop, package_session, verify_dataset
-from pipelines.dataset.synthetic import sphere_labels, write_synthetic_session
+from pipelines.samples.synthetic_dataset import sphere_labels, write_synthetic_session
 from pipelines.errors import DatasetError
 
 

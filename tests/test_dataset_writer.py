@@ -17,7 +17,7 @@ import pytest
 import pipelines
 from pipelines import geometry
 from pipelines.dataset import FrameDataset, layout, package_session, verify_dataset
-from pipelines.dataset.synthetic import sphere_labels, write_synthetic_session
+from pipelines.samples.synthetic_dataset import sphere_labels, write_synthetic_session
 from pipelines.dataset.writer import read_rgb
 from pipelines.errors import DatasetError
 from pipelines.session import read_session
@@ -170,7 +170,7 @@ def test_shards_with_vds_master_read_as_one_file(session_path, packaged, tmp_pat
 
 KILL_HELPER = '''
 import os, threading
-from pipelines.dataset.synthetic import sphere_labels
+from pipelines.samples.synthetic_dataset import sphere_labels
 
 def labels(session, key):
     block_at = int(os.environ.get("AMBFPP_BLOCK_AT", "-1"))
@@ -258,10 +258,10 @@ def test_bad_arguments_and_labels_are_named(session_path, tmp_path):
 def test_real_renderer_round_trip(tmp_path):
     from session_support import make_toy_session
 
-    from pipelines.render import render_session
+    from pipelines.render import render_session, session_labels
     path, gt = make_toy_session(tmp_path / "toy", n_frames=3)
     session = read_session(path)
-    r = package_session(session, tmp_path / "toy.h5", labels="raycast", progress=False)
+    r = package_session(session, tmp_path / "toy.h5", labels=session_labels("raycast"), progress=False)
     ds = FrameDataset(r.path, "left")
     for key, i, fl in render_session(session, backend="raycast", progress=False):
         item = ds[i]

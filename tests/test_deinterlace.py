@@ -9,7 +9,7 @@ from pipelines.camera.detect import detect_chessboard
 from pipelines.cli import main
 from pipelines.video.deinterlace import (VideoError, comb_ratio, deinterlace, deinterlace_video, detect_interlacing,
                                          split_fields)
-from pipelines.video.synthetic import moving_board_sequence, weave_fields
+from pipelines.samples.synthetic_video import moving_board_sequence, weave_fields
 
 BOARD = Board("chessboard", 9, 6, 0.012)
 K = np.array([[900.0, 0, 319.5], [0, 900.0, 239.5], [0, 0, 1]])

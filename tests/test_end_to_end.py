@@ -1,7 +1,7 @@
 """End to end: ``ambfpp demo`` on the sample rig session, judged from the packaged HDF5.
 
 The demo runs once (module fixture) on the sample session (generated on first use and cached
-in datasets/.cache, about 40 s; the demo itself about 40 s), through the public command line;
+in datasets/.cache of a checkout, about 40 s; the demo itself about 40 s), through the public command line;
 the assertions read what it wrote. The quick variant of the session is too short for the time
 alignment (it exists for the generator's own tests). Targets (issue 7): the drill's labels within median 0.3 mm and 0.3° of the truth, its
 mask IoU against masks rendered from the true poses ≥ 0.97.
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pipelines.demo import TARGETS, load_generator, run_demo
+from pipelines.samples.demo import TARGETS, load_generator, run_demo
 
 
 @pytest.fixture(scope="module")

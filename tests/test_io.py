@@ -22,9 +22,13 @@ def test_tum_round_trip(tmp_path, rng):
 
 
 def test_real_tracker_recording(shared_data):
+    # the file's stamps are index × 0.01 s from 0: by the stamp-0 rule its first pose is "not visible"
     traj = io.read_tum(shared_data / "pivot_sksurgery" / "poses.tum")
-    assert len(traj) == 57 and not traj.skipped
-    assert np.allclose(np.diff(traj.times), 0.01)
+    assert len(traj) == 56 and traj.n_hidden == 1 and not traj.skipped and traj.visible.all()
+    assert np.allclose(np.diff(traj.times), 0.01) and traj.times[0] == 0.01
+    kept = io.read_tum(shared_data / "pivot_sksurgery" / "poses.tum", keep_hidden=True)
+    assert len(kept) == 57 and kept.visible.tolist() == [False] + [True] * 56
+    assert np.array_equal(kept.T[0], np.eye(4)) and np.array_equal(kept.T[1:], traj.T)
     # a pointer pivoting ~0.4 m from a tracker ~2 m away: positions in metres
     assert 1.5 < np.median(np.linalg.norm(traj.T[:, :3, 3], axis=1)) < 3.0
 
@@ -37,7 +41,7 @@ def test_real_tracker_recording(shared_data):
 ])
 def test_tum_bad_lines_name_file_and_line(tmp_path, line, message):
     p = tmp_path / "bad.tum"
-    p.write_text("# comment\n0.0 0 0 0 0 0 0 1\n" + line + "\n0.2 0 0 0 0 0 0 1\n")
+    p.write_text("# comment\n0.05 0 0 0 0 0 0 1\n" + line + "\n0.2 0 0 0 0 0 0 1\n")
     with pytest.raises(FileFormatError) as e:
         io.read_tum(p)
     assert str(e.value).startswith(f"{p}:3: ") and message in str(e.value)
@@ -126,7 +130,7 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
     def fail(src, dst):
         raise OSError("disk full")
     monkeypatch.setattr(os, "replace", fail)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(FileFormatError, match=f"^{p}: cannot write: disk full"):
         io.atomic_write(p, "new")
     monkeypatch.undo()
     assert p.read_text() == "old" and sorted(x.name for x in tmp_path.iterdir()) == ["out.txt"]
@@ -136,7 +140,7 @@ def test_write_tum_rejects_bad_rotation(tmp_path):
     T = np.eye(4)
     T[:3, :3] *= 1.5
     with pytest.raises(Exception, match="not orthonormal"):
-        io.write_tum(tmp_path / "x.tum", [0.0], T[None])
+        io.write_tum(tmp_path / "x.tum", [1.0], T[None])
     assert not (tmp_path / "x.tum").exists()
 
 

@@ -29,11 +29,8 @@ def add_noise(rng, T, sigma_t=0.0, sigma_r=0.0):
 
 # --------------------------------------------------------------------------- real data
 @pytest.fixture
-def real_poses(shared_data):
-    path = shared_data / "pivot_sksurgery" / "poses.tum"
-    if not path.is_file():
-        pytest.skip(f"real pivot recording {path} is absent")
-    poses = read_pivot_poses(path)
+def real_poses(sksurgery_tum):
+    poses = read_pivot_poses(sksurgery_tum)          # stamps from 1 s: see conftest.shifted_tum_copy
     assert len(poses.T) == 57 and poses.n_skipped == 0
     return poses
 
@@ -72,8 +69,8 @@ def test_real_ransac_finds_a_better_inlier_set(real_poses):
     assert pivot_calibration(real_poses.T[best46], "algebraic").rms_coord_all * 1e3 < 1.0903
 
 
-def test_read_pivot_poses_counts_skipped_lines(tmp_path, real_poses, shared_data):
-    lines = (shared_data / "pivot_sksurgery" / "poses.tum").read_text().splitlines()
+def test_read_pivot_poses_counts_skipped_lines(tmp_path, real_poses, sksurgery_tum):
+    lines = sksurgery_tum.read_text().splitlines()
     lines.insert(5, "0.5 1 2 3 nan 0 0 1")
     lines.insert(9, "garbage")
     path = tmp_path / "with_bad_lines.tum"
@@ -362,9 +359,9 @@ def test_poses_that_are_not_a_pivoting_motion_get_a_warning():
 
 
 # --------------------------------------------------------------------------- command line
-def test_cli_default_is_robust_and_names_both_residuals(real_poses, shared_data, tmp_path):
+def test_cli_default_is_robust_and_names_both_residuals(real_poses, sksurgery_tum, tmp_path):
     from test_cli import run
-    tum = shared_data / "pivot_sksurgery" / "poses.tum"
+    tum = sksurgery_tum
     p = run("calibrate", "pivot", tum, "-o", tmp_path / "tip.yaml")
     assert "pivot calibration (robust): 47 of 57 poses used (inliers)" in p.stdout
     ref = pivot_calibration(real_poses.T)
@@ -390,7 +387,7 @@ def test_cli_warns_about_poses_that_are_not_a_pivoting_motion(tmp_path):
     T[:, :3, :3] = g.so3_exp(rng.normal(0, 1.0, (50, 3)))
     T[:, :3, 3] = rng.uniform(-0.3, 0.3, (50, 3))
     from pipelines.io import write_tum
-    write_tum(tmp_path / "random.tum", np.arange(50) * 0.01, T)
+    write_tum(tmp_path / "random.tum", 1.0 + np.arange(50) * 0.01, T)      # stamp 0 would mean "not visible"
     p = run("calibrate", "pivot", tmp_path / "random.tum", "-o", tmp_path / "tip.yaml")
     assert f"warning: {tmp_path / 'random.tum'}: RMS distance over all 50 poses" in p.stderr
     assert "implausible for a tool pivoting about a fixed point" in p.stderr

@@ -15,14 +15,14 @@ def readme_block(heading):
     return rest[start:rest.index("```", start)]
 
 
-def test_library_example_runs(tmp_path, shared_data, monkeypatch):
+def test_library_example_runs(tmp_path, shared_data, sksurgery_tum, monkeypatch):
     from pipelines import geometry as g
     from pipelines.io import PointPairs, read_transform_yaml, write_point_pairs
     rng = np.random.default_rng(4)
     T = random_transform(rng, 0.3)
     src = rng.uniform(-0.05, 0.05, (30, 3))
     write_point_pairs(tmp_path / "pairs.csv", PointPairs(src=src, dst=g.transform_points(T, src)))
-    shutil.copy(shared_data / "pivot_sksurgery" / "poses.tum", tmp_path / "tool.tum")
+    shutil.copy(sksurgery_tum, tmp_path / "tool.tum")       # stamps from 1 s: see conftest.shifted_tum_copy
     for name in ("hand.tum", "tracker_marker.tum"):
         shutil.copy(shared_data / "handeye_lcsr_20230828" / name, tmp_path / name)
     monkeypatch.chdir(tmp_path)

@@ -157,3 +157,23 @@ def test_result_record(rng):
     rec = register_affine(a, a + 0.1).to_record("tracker", "haptic")
     assert rec.transform_type == "affine" and rec.n_samples == 8 and "scales" in rec.extra["decomposition"]
     assert rec.residuals["fre_rms_m"] < 1e-12
+
+
+@pytest.mark.parametrize("method", ["rigid", "horn", "similarity", "affine"])
+def test_points_collinear_to_rounding_precision_are_refused(method, rng):
+    """Ten points on a 37 mm line written with 9 decimals: collinear within 1 nm, so the rotation
+    about the line is rounding noise; refused with the condition number named."""
+    line = np.outer(np.linspace(0, 0.037, 10), [0.6, 0.8, 0.0]) + [0.1, 0.2, 0.3]
+    src = np.round(line + rng.normal(0, 1e-9, line.shape), 9)
+    dst = np.round(g.transform_points(random_transform(rng), src), 9)
+    with pytest.raises(RegistrationError, match=r"collinear: condition number [\d.e+]+ > 1e\+06"):
+        register_points(src, dst, method)
+
+
+def test_absurd_coordinates_are_refused(rng):
+    src = rng.uniform(-0.05, 0.05, (8, 3))
+    dst = src.copy()
+    dst[3, 1] = 1e300
+    for method in ("rigid", "affine"):
+        with pytest.raises(RegistrationError, match=r"beyond 10000 m in point\(s\) \[3\].*units: mm"):
+            register_points(src, dst, method)

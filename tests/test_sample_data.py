@@ -1,6 +1,7 @@
 """The committed haptic → tracker sample is what its script makes, and behaves as designed."""
 
-import importlib.util
+import subprocess
+import sys
 
 import numpy as np
 
@@ -9,14 +10,12 @@ from pipelines.registration import evaluate_groups, expected_fre, register_affin
 
 from conftest import REPO
 
-DIR = REPO / "datasets" / "haptic_tracker"
+from pipelines.samples.haptic_tracker import SAMPLE_DIR as DIR
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("make_haptic_tracker", DIR / "make_haptic_tracker.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from pipelines.samples import haptic_tracker
+    return haptic_tracker
 
 
 def test_script_reproduces_committed_files(tmp_path):
@@ -26,6 +25,14 @@ def test_script_reproduces_committed_files(tmp_path):
     assert np.array_equal(new.src, old.src) and np.array_equal(new.dst, old.dst)
     assert list(new.group) == list(old.group)
     assert read_transform_yaml(tmp_path / "ground_truth.yaml").extra == read_transform_yaml(DIR / "ground_truth.yaml").extra
+
+
+def test_the_sample_ships_inside_the_package_and_the_checkout_script_remakes_it(tmp_path):
+    assert DIR == REPO / "pipelines" / "samples" / "data" / "haptic_tracker"
+    p = subprocess.run([sys.executable, str(REPO / "datasets" / "haptic_tracker" / "make_haptic_tracker.py"),
+                        "--out", str(tmp_path)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "pairs.csv").read_bytes() == (DIR / "pairs.csv").read_bytes()
 
 
 def test_affine_recovers_ground_truth_to_the_noise_limit():

@@ -1,7 +1,6 @@
-"""The synthetic rig session (datasets/make_sample_session.py): deterministic, and its ground
+"""The synthetic rig session (pipelines.samples.rig_session): deterministic, and its ground
 truth agrees with its data (images, bags, TUM files) to the noise it claims."""
 
-import importlib.util
 import os
 
 import numpy as np
@@ -24,10 +23,8 @@ TOOLS = ("Pointer", "Drill", "Phantom", "Microscope")
 
 
 def load_script():
-    spec = importlib.util.spec_from_file_location("make_sample_session", REPO / "datasets" / "make_sample_session.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from pipelines.samples import rig_session
+    return rig_session
 
 
 @pytest.fixture(scope="module")
@@ -424,3 +421,22 @@ def test_generate_replaces_an_old_folder_atomically(mss, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         mss.generate(out)
     assert sorted(p.name for p in out.iterdir()) == ["new.txt"] and not (tmp_path / "s.partial").exists()
+
+
+def test_the_checkout_script_runs_the_packaged_generator():
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, str(REPO / "datasets" / "make_sample_session.py"), "--help"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "--quick" in p.stdout and "synthetic rig session" in p.stdout
+
+
+def test_the_cache_folder_follows_the_environment(mss, tmp_path, monkeypatch):
+    monkeypatch.setenv("AMBFPP_CACHE", str(tmp_path / "c"))
+    assert mss.cache_root() == tmp_path / "c"
+    monkeypatch.delenv("AMBFPP_CACHE")
+    assert mss.cache_root() == REPO / "datasets" / ".cache"          # a checkout
+    monkeypatch.setattr(mss, "_ROOT", tmp_path / "site-packages")    # an installed package
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert mss.cache_root() == tmp_path / "xdg" / "ambfpp"

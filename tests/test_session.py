@@ -22,9 +22,16 @@ def test_read_toy_session(tmp_path):
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d["objects"]["phantom"].update(id=1), "objects.phantom.id: expected a unique integer"),
     (lambda d: d["objects"]["drill"].update(mesh="nope.stl"), "objects.drill.mesh: no such file 'nope.stl'"),
-    (lambda d: d["objects"]["drill"].update(colour="red"), "objects.drill: unknown key(s) colour"),
-    (lambda d: d["poses"]["left"].update(probe="x.tum"), "poses.left: unknown key(s) probe"),
-    (lambda d: d.pop("cameras"), "cameras: expected a non-empty mapping"),
+    (lambda d: d["objects"]["drill"].update(colour="red"), "objects.drill.colour: unknown key (expected one of mesh, units, id, keypoints)"),
+    (lambda d: d["poses"]["left"].update(probe="x.tum"), "poses.left.probe: unknown object (expected one of drill, phantom)"),
+    (lambda d: d.pop("cameras"), "missing key 'cameras'"),
+    (lambda d: d.update(cameras={}), "cameras: expected a non-empty mapping"),
+    (lambda d: d["cameras"].update({"../up": d["cameras"]["left"]}), "cameras.../up: expected a plain camera key"),
+    (lambda d: d["objects"].update({"/abs/drill": d["objects"]["drill"]}), "objects./abs/drill: expected a plain object"),
+    (lambda d: d["objects"]["drill"].update(keypoints=[0, 0, 1]), "objects.drill.keypoints: expected a mapping"),
+    (lambda d: d["objects"]["drill"].update(keypoints={"tip": [0, 0, 1e300]}), "objects.drill.keypoints.tip: |value|"),
+    (lambda d: d["objects"]["drill"].update(id=True), "objects.drill.id: expected an integer"),
+    (lambda d: d["cameras"]["left"].update(frames="."), "cameras.left.frames: '.' is a directory"),
     (lambda d: d["objects"]["drill"].update(units="inch"), "objects.drill.units: expected one of"),
 ])
 def test_session_errors_name_the_key(tmp_path, edit, message):

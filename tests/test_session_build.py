@@ -94,7 +94,7 @@ def test_session_build_names_the_bad_key(rig):
     spec = yaml.safe_load((rig["path"] / "spec.yaml").read_text())
     spec["objects"]["drill"]["marker_to_objekt"] = "M.yaml"
     (rig["path"] / "spec.yaml").write_text(yaml.safe_dump(spec))
-    with pytest.raises(FileFormatError, match="objects.drill: unknown key.*marker_to_objekt"):
+    with pytest.raises(FileFormatError, match="objects.drill.marker_to_objekt: unknown key"):
         build_session(rig["path"] / "spec.yaml", rig["path"] / "s3")
     spec["objects"]["drill"].pop("marker_to_objekt")
     spec["rig"]["hand_eye"] = "missing.yaml"

@@ -38,7 +38,7 @@ def test_a_pivot_calibration_run_stays_light(tmp_path):
     rng = np.random.default_rng(0)
     R = geometry.so3_exp(rng.normal(0, 0.3, (40, 3)))
     t = np.array([0.1, 0.2, 1.5]) - R @ np.array([0.0, 0.01, 0.15]) + rng.normal(0, 1e-4, (40, 3))
-    write_tum(tmp_path / "pivot.tum", np.arange(40) * 0.01, geometry.make_transform(R, t))
+    write_tum(tmp_path / "pivot.tum", 1.0 + np.arange(40) * 0.01, geometry.make_transform(R, t))
     out = tmp_path / "tip.yaml"
     mods = loaded(f"import pipelines.cli as c\nassert c.main(['calibrate', 'pivot', {str(tmp_path / 'pivot.tum')!r}, "
                   f"'-o', {str(out)!r}]) == 0")

@@ -121,19 +121,17 @@ def evaluate_reprojection(camera_yaml, board_yaml, x_yamls, target_yaml, poses_t
     from ..camera.board import read_board_yaml
     from ..camera.detect import detect_views
     from ..camera.sources import View
-    from ..io import read_camera_yaml, read_transform_yaml, read_tum
+    from ..io import poses_at_times, read_camera_yaml, read_frames_csv, read_transform_yaml, read_tum
     from .reprojection_report import write_reprojection_report
 
     camera = read_camera_yaml(camera_yaml)
     board = read_board_yaml(board_yaml)
     T_tb = read_transform_yaml(target_yaml).matrix
-    from ..video.sources import read_frames_csv
     files, times = read_frames_csv(frames_csv)
     traj = read_tum(poses_tum)
     views = [View(name=p.name, path=p) for p in files]
     dets = detect_views(views, board, progress=progress, desc="detect").detections
-    from ..sync.streams import poses_at_frames
-    poses = poses_at_frames(times, traj.times, traj.T)
+    poses = poses_at_times(times, traj.times, traj.T)
     results = [reprojection_errors(camera, read_transform_yaml(x).matrix, T_tb, poses, dets, label=Path(x).name)
                for x in x_yamls]
     write_reprojection_report(results, files, out_dir, n_overlays=n_overlays)

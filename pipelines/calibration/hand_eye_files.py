@@ -160,7 +160,7 @@ def calibrate_hand_eye_files(hand_path, eye_path, out_path, method: str = None, 
     hand, eye = read_tracker_tum(hand_path), read_tracker_tum(eye_path)
     T_hand = geometry.invert_transform(hand.T) if invert_hand else hand.T
     T_eye = geometry.invert_transform(eye.T) if invert_eye else eye.T
-    pairing = pair_poses_by_time(hand.times, T_hand, eye.times, T_eye, tolerance_s)
+    pairing = pair_poses_by_time(hand.times, T_hand, eye.times, T_eye, tolerance_s, names=(hand_path, eye_path))
     H, E = pairing.T_a, pairing.T_b
     notes = []
     check = he.check_input_orientation(H, E, seed=seed)

@@ -231,11 +231,13 @@ def _fmt_mm(v):
 @dataclass
 class PivotPoses:
     """Poses read by :func:`read_pivot_poses`: ``T`` (N, 4, 4) T_tracker_tool in metres, ``times`` (N,)
-    seconds, ``skipped`` a list of (line number, reason) of the lines left out."""
+    seconds, ``skipped`` a list of (line number, reason) of the lines left out, ``n_hidden`` the
+    lines stamped 0 (tool not visible), left out too."""
 
     T: np.ndarray
     times: np.ndarray
     skipped: list
+    n_hidden: int = 0
 
     @property
     def n_skipped(self):
@@ -245,13 +247,14 @@ class PivotPoses:
 def read_pivot_poses(path):
     """Read pivot poses from a TUM file (``t tx ty tz qx qy qz qw``, metres), leniently.
 
-    Lines that are not valid poses are left out and reported (``read_tum(skip_invalid=True)``).
-    Poses are kept whatever their timestamp (a recording may start at t = 0).
-    Returns :class:`PivotPoses`; raises FileFormatError when no line holds a pose.
+    Lines that are not valid poses are left out and reported (``read_tum(skip_invalid=True)``);
+    lines stamped 0 are "tool not visible" (the toolkit's one stamp-0 rule, :mod:`pipelines.io.tum`)
+    and are left out and counted. Returns :class:`PivotPoses`; raises FileFormatError when no line
+    holds a pose.
     """
     from ..io import read_tum
     traj = read_tum(path, skip_invalid=True)
-    return PivotPoses(T=traj.T, times=traj.times, skipped=list(traj.skipped))
+    return PivotPoses(T=traj.T, times=traj.times, skipped=list(traj.skipped), n_hidden=int(traj.n_hidden))
 
 
 # --------------------------------------------------------------------------- validation

@@ -35,15 +35,32 @@ import numpy as np
 import yaml
 
 from ..errors import CameraError, FileFormatError
-from ..io import atomic_write, read_yaml_mapping
+from ..io import atomic_write
+from ..io.spec import AnyOf, Bool, Choice, Integer, Key, ListOf, Mapping, Number, SpecError, String, load_yaml, spec_error
 
 BOARD_TYPES = ("chessboard", "charuco")
 DETECTORS = ("classic", "sb")
 #: length units a board YAML may declare, in metres
 LENGTH_UNITS = {"m": 1.0, "cm": 1e-2, "mm": 1e-3, "um": 1e-6}
-_KEYS = {"chessboard": {"type", "inner_corners", "square_size", "units", "detector", "subpix_window"},
-         "charuco": {"type", "squares", "square_size", "marker_size", "units", "dictionary", "legacy_pattern",
-                     "subpix_window"}}
+_SUBPIX = Key(AnyOf(Choice("auto"), Integer(minimum=1), pick=lambda v: 1 if isinstance(v, int) else 0), default="auto")
+_LENGTH = Number(minimum=0.0)
+#: the declarative spec of a board YAML, per board type (module docstring)
+BOARD_SPECS = {
+    "chessboard": Mapping({"type": Key(Choice(*BOARD_TYPES), required=True),
+                           "inner_corners": Key(ListOf(Integer(minimum=2), 2, 2, what="[cols, rows] integers"),
+                                                required=True),
+                           "square_size": Key(_LENGTH, required=True), "units": Key(Choice(*LENGTH_UNITS), required=True),
+                           "detector": Key(Choice(*DETECTORS), default="classic"), "subpix_window": _SUBPIX},
+                          what="a mapping with type: chessboard or charuco (a board)"),
+    "charuco": Mapping({"type": Key(Choice(*BOARD_TYPES), required=True),
+                        "squares": Key(ListOf(Integer(minimum=3), 2, 2, what="[cols, rows] integers"), required=True),
+                        "square_size": Key(_LENGTH, required=True), "marker_size": Key(_LENGTH, required=True),
+                        "units": Key(Choice(*LENGTH_UNITS), required=True),
+                        "dictionary": Key(String(what="a cv2.aruco dictionary name such as DICT_5X5_100",
+                                                 nonempty=True), required=True),
+                        "legacy_pattern": Key(Bool(), default=False), "subpix_window": _SUBPIX},
+                       what="a mapping with type: chessboard or charuco (a board)"),
+}
 
 
 @dataclass(frozen=True)
@@ -164,36 +181,25 @@ class Board:
 
 
 def read_board_yaml(path):
-    """Read a board YAML (keys in the module docstring) into a :class:`Board`, lengths in
-    metres. Raises FileFormatError for a missing, unknown or ill-typed key and for an
-    impossible board (e.g. markers larger than squares)."""
-    doc = read_yaml_mapping(path, f"type: one of {BOARD_TYPES}")
-    if doc.get("type") not in BOARD_TYPES:
-        raise FileFormatError(path, None, f"type: expected one of {BOARD_TYPES}, got {doc.get('type')!r}")
-    kind = doc["type"]
-    unknown = set(doc) - _KEYS[kind]
-    if unknown:
-        raise FileFormatError(path, None, f"unknown key(s) for a {kind}: {', '.join(sorted(unknown))} "
-                              f"(expected {', '.join(sorted(_KEYS[kind]))})")
-    grid_key = "inner_corners" if kind == "chessboard" else "squares"
-    required = {grid_key, "square_size", "units"} | ({"marker_size", "dictionary"} if kind == "charuco" else set())
-    missing = required - set(doc)
-    if missing:
-        raise FileFormatError(path, None, f"missing key(s) {', '.join(sorted(missing))} for a {kind}")
-    units = doc["units"]
-    if units not in LENGTH_UNITS:
-        raise FileFormatError(path, None, f"units: expected one of {list(LENGTH_UNITS)}, got {units!r}")
-    grid = doc[grid_key]
-    if not (isinstance(grid, list) and len(grid) == 2 and all(isinstance(v, int) for v in grid)):
-        raise FileFormatError(path, None, f"{grid_key}: expected [cols, rows] integers, got {grid!r}")
+    """Read a board YAML (keys in the module docstring, checked against :data:`BOARD_SPECS`)
+    into a :class:`Board`, lengths in metres. Raises FileFormatError (file, line, key) for a
+    missing, unknown or ill-typed key and for an impossible board (e.g. markers larger than
+    squares)."""
+    doc, lines = load_yaml(path, f"a board (type: one of {BOARD_TYPES})", with_lines=True)
+    if not isinstance(doc, dict):
+        raise FileFormatError(path, None, f"expected a mapping with type: one of {BOARD_TYPES}")
     try:
-        scale = LENGTH_UNITS[units]
-        return Board(kind=kind, cols=grid[0], rows=grid[1], square_size=float(doc["square_size"]) * scale,
-                     marker_size=float(doc.get("marker_size", 0.0)) * scale, dictionary=str(doc.get("dictionary", "")),
-                     legacy_pattern=bool(doc.get("legacy_pattern", False)),
-                     detector=str(doc.get("detector", "classic")), subpix_window=doc.get("subpix_window", "auto"))
-    except (TypeError, ValueError) as e:
-        raise FileFormatError(path, None, f"expected numbers for square_size/marker_size ({e})") from None
+        kind = Choice(*BOARD_TYPES).check(doc.get("type"), "type")
+        doc = BOARD_SPECS[kind].check(doc)
+    except SpecError as e:
+        raise spec_error(path, e, lines) from None
+    grid = doc["inner_corners" if kind == "chessboard" else "squares"]
+    scale = LENGTH_UNITS[doc["units"]]
+    try:
+        return Board(kind=kind, cols=grid[0], rows=grid[1], square_size=doc["square_size"] * scale,
+                     marker_size=doc.get("marker_size", 0.0) * scale, dictionary=doc.get("dictionary", ""),
+                     legacy_pattern=doc.get("legacy_pattern", False), detector=doc.get("detector", "classic"),
+                     subpix_window=doc["subpix_window"])
     except CameraError as e:
         raise FileFormatError(path, None, str(e)) from None
 

@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import CameraError
+from ..io.tum import HIDDEN_STAMP
 
 #: fewest corners a pose is computed from
 MIN_CORNERS = 6
@@ -57,7 +58,8 @@ class BoardPoses:
 def board_poses(views, times, board, camera, progress=True):
     """Detect the board in every view (:func:`pipelines.camera.detect.detect_views`) and compute
     its pose (:func:`board_pose`). views: :class:`pipelines.camera.sources.View` list; times:
-    (F,) seconds. Returns :class:`BoardPoses`; raises CameraError when no frame gives a pose."""
+    (F,) seconds. Frames without a finite time or a finite pose, or at time 0 (which a TUM file
+    reads as "not visible"), are skipped with the reason, never written. Returns :class:`BoardPoses`; raises CameraError when no frame gives a pose."""
     from .detect import detect_views
     dets = detect_views(views, board, progress=progress, desc="board poses").detections
     keep_t, keep_T, rms, names, skipped = [], [], [], [], []
@@ -65,10 +67,19 @@ def board_poses(views, times, board, camera, progress=True):
         if not det.found:
             skipped.append((det.name, det.warning or "board not found"))
             continue
+        if not np.isfinite(t):
+            skipped.append((det.name, f"frame time {t!r} is not a finite number"))
+            continue
+        if t == HIDDEN_STAMP:
+            skipped.append((det.name, "frame time 0 s: a TUM pose stamped 0 means 'not visible' (stamp-0 rule)"))
+            continue
         try:
             T, e = board_pose(det.corners, det.object_points, camera)
         except CameraError as err:
             skipped.append((det.name, str(err)))
+            continue
+        if not (np.all(np.isfinite(T)) and np.isfinite(e)):
+            skipped.append((det.name, "PnP gave a non-finite pose"))
             continue
         keep_t.append(t)
         keep_T.append(T)
@@ -90,6 +101,8 @@ def board_poses_files(source, camera_yaml, board_yaml, out_tum, fps=30.0, progre
     from .board import read_board_yaml
     from .sources import View, list_images
     source = Path(source)
+    if not (np.isfinite(fps) and fps > 0):
+        raise CameraError(f"board poses: fps must be a finite number > 0, got {fps!r}")
     if source.is_dir():
         files = list_images(source)
         times = np.arange(len(files)) / float(fps)

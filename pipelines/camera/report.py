@@ -1,20 +1,11 @@
 """Files a camera calibration writes: the stereo YAML, the report (Markdown + JSON) and the plot
 of per-view errors. Every file goes through :func:`pipelines.io.atomic_write`.
 
-Stereo YAML keys (plain YAML, matrices as row-major nested lists, lengths in metres)::
-
-    image_width, image_height     # pixels
-    left_camera, right_camera     # camera names (their own ROS YAMLs hold the intrinsics)
-    units: m
-    R: 3×3, T: [3]                # p_right = R p_left + T (cv2.stereoCalibrate)
-    T_right_left: 4×4             # the same as one transform
-    E: 3×3, F: 3×3                # essential and fundamental matrices (F on undistorted pixels)
-    baseline_m                    # ‖T‖
-    R1, R2: 3×3, P1, P2: 3×4, Q: 4×4   # cv2.stereoRectify (CALIB_ZERO_DISPARITY)
-    rms_px, n_pairs
-    intrinsics:                   # per camera name (when the mono calibrations are given):
-      left: {k_coefficients, tangential, k_coefficients_reason,   # radial terms estimated, and why
-             principal_point_sigma_px: [σ cx, σ cy]}               # mono calibration's σ
+The stereo YAML format (keys, units, the OpenCV ``FileStorage``-readable layout) and its reader
+and writer live in :mod:`pipelines.io.stereo_yaml`; :func:`write_stereo_yaml` here makes its
+document from a :class:`StereoCalibration` (and the two mono calibrations, for the
+``intrinsics`` block: per camera name ``k_coefficients``, ``tangential``,
+``k_coefficients_reason``, ``principal_point_sigma_px``).
 
 Report JSON: ``cameras`` (per camera: intrinsics, standard deviations (``std_intrinsics``,
 Gauss–Newton with the board poses marginalised; ``std_intrinsics_opencv``, OpenCV's own),
@@ -34,13 +25,10 @@ import json
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from ..errors import FileFormatError
-from ..io import atomic_write, read_yaml_mapping
-
-STEREO_YAML_MATRICES = {"R": (3, 3), "T": (3,), "T_right_left": (4, 4), "E": (3, 3), "F": (3, 3), "R1": (3, 3),
-                        "R2": (3, 3), "P1": (3, 4), "P2": (3, 4), "Q": (4, 4)}
+from ..io import atomic_write
+from ..io.stereo_yaml import STEREO_YAML_MATRICES, read_stereo_yaml  # noqa: F401  (kept importable from here)
+from ..io.stereo_yaml import write_stereo_yaml as _write_stereo_doc
 
 
 def _stats(values):
@@ -51,8 +39,8 @@ def _stats(values):
 
 
 def write_stereo_yaml(path, stereo, monos=None):
-    """Write a :class:`StereoCalibration` as the stereo YAML of the module docstring; ``monos``
-    (the two :class:`MonoCalibration`) add the ``intrinsics`` block."""
+    """Write a :class:`StereoCalibration` as a stereo YAML (:mod:`pipelines.io.stereo_yaml`);
+    ``monos`` (the two :class:`MonoCalibration`) add the ``intrinsics`` block. Returns the path."""
     doc = {"image_width": stereo.left.width, "image_height": stereo.left.height,
            "left_camera": stereo.left.name, "right_camera": stereo.right.name, "units": "m",
            "R": np.asarray(stereo.R).tolist(), "T": np.asarray(stereo.T).ravel().tolist(),
@@ -65,26 +53,7 @@ def write_stereo_yaml(path, stereo, monos=None):
             "k_coefficients": m.k_coefficients, "tangential": bool(m.options.tangential),
             "k_coefficients_reason": _k_reason(m),
             "principal_point_sigma_px": [float(v) for v in m.principal_point_sigma]} for m in monos}
-    return atomic_write(path, yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=140))
-
-
-def read_stereo_yaml(path):
-    """Read a stereo YAML: a dict with the matrices as numpy arrays (shapes checked) and the
-    scalars as they are. Raises FileFormatError naming a missing or ill-shaped key."""
-    doc = read_yaml_mapping(path, "the keys of a stereo YAML")
-    missing = [k for k in (*STEREO_YAML_MATRICES, "image_width", "image_height", "baseline_m") if k not in doc]
-    if missing:
-        raise FileFormatError(path, None, f"missing key(s) {', '.join(missing)} of a stereo YAML")
-    out = dict(doc)
-    for key, shape in STEREO_YAML_MATRICES.items():
-        try:
-            a = np.array(doc[key], dtype=np.float64)
-        except (TypeError, ValueError):
-            raise FileFormatError(path, None, f"{key}: expected numbers") from None
-        if a.shape != shape or not np.all(np.isfinite(a)):
-            raise FileFormatError(path, None, f"{key}: expected a finite {'×'.join(map(str, shape))} matrix, got {a.shape}")
-        out[key] = a
-    return out
+    return _write_stereo_doc(path, doc)
 
 
 def _k_reason(cal):

@@ -4,7 +4,8 @@ Reading side (imports only numpy and h5py): :class:`FrameDataset`, :func:`open_t
 Writing side and tools (need the full stack, imported on first use):
 :func:`package_session` (:mod:`.writer`), :func:`dataset_info`, :func:`verify_dataset`,
 :func:`export_bop` (:mod:`.tools`). The file layout is documented in :mod:`.layout`;
-:mod:`.synthetic` makes sessions and labels for tests and benchmarks without a renderer.
+:mod:`pipelines.samples.synthetic_dataset` (outside the library core) makes sessions and labels
+for tests and benchmarks without a renderer.
 """
 
 from .loader import FRAME_FIELDS, OBJECT_FIELDS, FrameDataset, open_training_set

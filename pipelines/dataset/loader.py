@@ -26,11 +26,17 @@ FRAME_FIELDS = tuple(FRAME_DATASETS)
 OBJECT_FIELDS = tuple(OBJECT_DATASETS)
 
 
+#: root attributes every training set carries (the writer sets them before the first frame)
+REQUIRED_ROOT_ATTRS = ("units", "conventions", "objects", "cameras", "compression")
+JSON_ROOT_ATTRS = REQUIRED_ROOT_ATTRS
+
+
 def open_training_set(path, mode="r"):
     """Open a training set with h5py after checking that it is one (root attribute ``schema``)
     of a version this code reads; imports ``hdf5plugin`` first when the file's
     ``requires_hdf5plugin`` attribute is set. Returns the open ``h5py.File``; raises
-    DatasetError for a missing, foreign or too new file, or a missing hdf5plugin."""
+    DatasetError for a missing, foreign or too new file, one without the root attributes every
+    training set carries (:data:`REQUIRED_ROOT_ATTRS`, JSON), or a missing hdf5plugin."""
     try:
         f = h5py.File(path, mode)
     except (OSError, ValueError) as e:
@@ -46,6 +52,15 @@ def open_training_set(path, mode="r"):
         if not 1 <= version <= SCHEMA_VERSION:
             raise DatasetError(f"{path}: schema_version {version} is not one this version reads "
                                f"(1…{SCHEMA_VERSION}); update ambfpp")
+        missing = [k for k in REQUIRED_ROOT_ATTRS if k not in f.attrs]
+        if missing:
+            raise DatasetError(f"{path}: root attribute(s) {', '.join(missing)} missing: not a complete AMBF++ "
+                               "training set (an unfinished or foreign write)")
+        for key in JSON_ROOT_ATTRS:
+            try:
+                root_attrs_json(f.attrs, key)
+            except (ValueError, TypeError) as e:
+                raise DatasetError(f"{path}: root attribute {key!r} is not valid JSON ({e})") from None
         if bool(f.attrs.get("requires_hdf5plugin", False)):
             name = root_attrs_json(f.attrs, "compression").get("name")
             try:

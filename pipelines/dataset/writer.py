@@ -16,20 +16,35 @@ How a file is written, so that an interrupted run never looks finished and can b
   HDF5's metadata cache then keeps every chunk's index entry, about 170 bytes per image
   chunk, 0.5 kB per frame, until the file is closed: use shards for sessions of 100k frames);
 * ``resume=True`` reopens the ``.partial`` file, checks that it was made from the same
-  session (``Session.hash``), labels source, compression and sharding, and continues after
-  ``frames_done``; complete shards are kept;
+  session (``Session.hash``), labels source, compression and sharding, verifies the Fletcher-32
+  checksum of every chunk it keeps (raw chunk bytes, no decompression) and continues after
+  ``frames_done``; a chunk that fails its checksum moves the restart back to its first frame, so
+  the damaged frames are written again (``PackageResult.repaired``); complete shards are kept
+  when every chunk passes, else written again;
+* chunks are written as the frames come (no chunk cache: ``rdcc_nbytes=0``), so a checkpoint's
+  flush writes metadata only, and a write that fails does so in a frame's write, before the
+  metadata of the last checkpoint is touched;
+* a write that fails (disk full, quota, file too large, I/O error) stops the run with one
+  :class:`DatasetError` naming the file: nothing more reaches the ``.partial`` file (HDF5's file
+  descriptor is pointed at ``/dev/null`` before the file is closed, so the state of the last
+  checkpoint stays on disk and ``--resume`` can continue once there is room) and no final file is
+  made;
+* an output path that is a directory is refused before anything is read or rendered;
 * labels (rendering) run in a background thread and frame images are decoded by two more,
   a few frames ahead of the HDF5 writes (OpenCV and HDF5 release the GIL while they decode,
   compress and write).
 """
 
+import contextlib
 import dataclasses
 import datetime
+import errno
 import itertools
 import json
 import math
 import os
 import queue
+import re
 import sys
 import threading
 import time
@@ -59,8 +74,10 @@ RESUME_KEYS = ("schema_version", "session_hash", "labels_source", "compression",
 class PackageResult:
     """What package_session wrote: ``path`` (the file to open: the single file or the master),
     ``shards`` (shard paths, empty for one file), ``n_frames`` {camera: N}, ``compression``,
-    ``bytes`` on disk (all files), ``seconds`` of this run, ``frames_written`` in this run and
-    ``resumed_from`` {camera: frames already on disk when the run started}."""
+    ``bytes`` on disk (all files), ``seconds`` of this run, ``frames_written`` in this run,
+    ``resumed_from`` {camera: frames already on disk when the run started} and ``repaired``
+    {file name: [(camera, first frame written again), ...]} for kept files whose chunks failed
+    their Fletcher-32 checksum on resume."""
 
     path: Path
     shards: list
@@ -70,6 +87,7 @@ class PackageResult:
     seconds: float
     frames_written: int
     resumed_from: dict = field(default_factory=dict)
+    repaired: dict = field(default_factory=dict)
 
     @property
     def frames_per_s(self):
@@ -84,9 +102,12 @@ class PackageResult:
             resumed = ", already complete"
         else:
             resumed = f", resumed after {resumed} frames" if resumed else ""
+        repaired = "; ".join(f"{name}: {', '.join(f'{cam} from frame {row}' for cam, row in items)}"
+                             for name, items in self.repaired.items())
+        repaired = f"; checksum failures on resume, written again: {repaired}" if repaired else ""
         return (f"{self.path}: {sum(self.n_frames.values())} frames ({cams}){shards}, {self.bytes / 1e6:.1f} MB, "
                 f"{self.compression}; {self.frames_written} frames in {self.seconds:.1f} s "
-                f"({self.frames_per_s:.1f} frames/s){resumed}")
+                f"({self.frames_per_s:.1f} frames/s){resumed}{repaired}")
 
 
 @dataclass
@@ -192,10 +213,24 @@ def _write_skeleton(f, session, meta, ranges, make_dataset, extra_attrs):
     if session.stereo:
         st = f.create_group("stereo")
         for key in ("T_right_left", "R", "T"):
-            st.create_dataset(key, data=np.asarray(session.stereo[key], dtype=np.float64))
-        st.create_dataset("baseline_m", data=float(session.stereo["baseline_m"]))
+            _compact_dataset(st, key, session.stereo[key])
+        _compact_dataset(st, "baseline_m", float(session.stereo["baseline_m"]))
         st.attrs.update({"left_camera": str(session.stereo.get("left_camera", "")),
                          "right_camera": str(session.stereo.get("right_camera", "")), "units": "m"})
+
+
+def _compact_dataset(group, name, value):
+    """A small float64 dataset (array or scalar) in the compact layout: its data live in the
+    object header (metadata), so nothing reaches the file before the next flush. (A contiguous
+    dataset's data are written when it is closed, and a close that fails to write leaves HDF5
+    unusable.) h5py's create_dataset makes scalars contiguous whatever it is told: hence the
+    low-level calls."""
+    a = np.array(value, dtype=np.float64)          # a contiguous copy; a scalar stays 0-d
+    space = h5py.h5s.create_simple(a.shape) if a.shape else h5py.h5s.create(h5py.h5s.SCALAR)
+    dcpl = h5py.h5p.create(h5py.h5p.DATASET_CREATE)
+    dcpl.set_layout(h5py.h5d.COMPACT)
+    dsid = h5py.h5d.create(group.id, name.encode(), h5py.h5t.NATIVE_DOUBLE, space, dcpl=dcpl)
+    dsid.write(h5py.h5s.ALL, h5py.h5s.ALL, a)
 
 
 def _real_dataset_maker(compression):
@@ -324,26 +359,26 @@ def read_rgb(path, width, height):
 
 def _sub_session(session, key, first, end):
     """The session restricted to camera ``key``, frames [first, end) (for resume and shards)."""
-    from ..session import SessionCamera
     c = session.cameras[key]
-    cam = SessionCamera(key, c.model, c.files[first:end], c.times[first:end], c.rectified,
-                        {o: p[first:end] for o, p in c.poses.items()})
+    cam = dataclasses.replace(c, files=c.files[first:end], times=c.times[first:end],
+                              poses={o: p[first:end] for o, p in c.poses.items()})
     return dataclasses.replace(session, cameras={key: cam})
 
 
 def _labels_function(labels):
     """(function(session, camera_key) -> iterable of (camera_key, frame_index, FrameLabels),
-    name recorded in the file) from the ``labels`` argument of package_session."""
+    name recorded in the file) from the ``labels`` argument of package_session: the callable's
+    ``labels_source`` attribute when it has one, else its module and qualified name."""
     if isinstance(labels, str):
-        backend = labels
-
-        def render(session, key):
-            from ..render import render_session
-            return render_session(session, camera_key=key, backend=backend, roi=True, progress=False)
-        return render, backend
+        raise DatasetError(f"labels: expected a labels source, got the name {labels!r}: the packager does not render "
+                           f"by itself; pass pipelines.render.session_labels({labels!r})")
     if callable(labels):
-        return labels, f"{getattr(labels, '__module__', '')}.{getattr(labels, '__qualname__', type(labels).__name__)}"
-    raise DatasetError(f"labels: expected a renderer backend name or a callable, got {type(labels).__name__}")
+        name = getattr(labels, "labels_source", None)
+        if not isinstance(name, str) or not name:
+            name = f"{getattr(labels, '__module__', '')}.{getattr(labels, '__qualname__', type(labels).__name__)}"
+        return labels, name
+    raise DatasetError(f"labels: expected a labels source (a callable such as pipelines.render.session_labels"
+                       f"('pyrender')), got {type(labels).__name__}")
 
 
 class _CameraWriter:
@@ -359,12 +394,12 @@ class _CameraWriter:
         self.size = (cam.model.height, cam.model.width)
         self.names = list(session.objects)
         self.images = {k: g[k] for k in L.IMAGE_DATASETS}
-        self.buffers = {}
-        for name in ("time", "source_index"):
-            self.buffers[name] = np.array(g[name][()])
-        for oname in self.names:
-            for name in L.OBJECT_DATASETS:
-                self.buffers[f"objects/{oname}/{name}"] = np.array(g["objects"][oname][name][()])
+        self.buffers, self.small = {}, {}
+        for path in ("time", "source_index", *(f"objects/{o}/{k}" for o in self.names for k in L.OBJECT_DATASETS)):
+            # kept open until the file closes: a dataset closed after a write flushes its chunk
+            # cache then, and a write failing inside that close leaves HDF5 unusable
+            self.small[path] = g[path]
+            self.buffers[path] = _rows_on_disk(self.small[path], self.done)
         self.kp_index = None                # per object: indices into labels.keypoints, from the first frame
         self.kp_names = {o: list(session.objects[o].keypoints) for o in self.names}
 
@@ -434,7 +469,7 @@ class _CameraWriter:
             return
         sl = slice(self.flushed, self.done)
         for path, buf in self.buffers.items():
-            self.g[path][sl] = buf[sl]
+            self.small[path][sl] = buf[sl]
         self.g.attrs["frames_done"] = self.done
         self.f.flush()
         self.flushed = self.done
@@ -471,6 +506,15 @@ def _chunked_datasets(g):
     return [(n, g[n]) for n in names if g[n].chunks is not None]
 
 
+def _rows_on_disk(ds, done):
+    """A copy of dataset ``ds`` in memory with its first ``done`` rows read from the file and the
+    others at the fill value (rows past ``done`` may sit in chunks that are to be written again)."""
+    buf = np.full(ds.shape, ds.fillvalue, dtype=ds.dtype)
+    if done:
+        buf[:done] = ds[:done]
+    return buf
+
+
 def _first_missing_row(ds, done):
     """The first row < done whose chunk is not allocated in the file, or None."""
     step = ds.chunks[0]
@@ -481,42 +525,180 @@ def _first_missing_row(ds, done):
     return None
 
 
+# --------------------------------------------------------------------------- checksums
+def fletcher32(data) -> int:
+    """HDF5's Fletcher-32 checksum (``H5_checksum_fletcher32``) of the bytes ``data``: 16-bit
+    big-endian words (an odd last byte is the high byte of a last word), both sums modulo 65535,
+    with 65535 standing for a non-zero multiple of 65535 (HDF5 folds the carries that way); the
+    result is ``sum2 << 16 | sum1``. Vectorised: no loop over the words."""
+    b = np.frombuffer(data, np.uint8)
+    if b.size % 2:
+        b = np.concatenate([b, np.zeros(1, np.uint8)])
+    w = b.view(">u2").astype(np.int64)
+    total = int(w.sum())
+    if total == 0:
+        return 0
+    n = w.size
+    acc = 0                              # Σ (n − i)·w_i mod 65535, in blocks that never overflow int64
+    for a in range(0, n, 1 << 20):
+        k = np.arange(a, min(a + (1 << 20), n), dtype=np.int64)
+        acc = (acc + int(((n - k) % 65535 * w[a:a + k.size]).sum() % 65535)) % 65535
+    return ((acc or 65535) << 16) | (total % 65535 or 65535)
+
+
+def _fletcher_ok(raw) -> bool:
+    """Whether a raw chunk (filtered bytes + the 4-byte checksum HDF5's Fletcher-32 filter appends,
+    little endian) passes the check HDF5 makes on reading it (the byte-swapped form of files older
+    than HDF5 1.6.3 counts too)."""
+    if len(raw) < 4:
+        return False
+    stored = int.from_bytes(raw[-4:], "little")
+    c = fletcher32(raw[:-4]).to_bytes(4, "little")
+    return stored in (int.from_bytes(c, "little"), int.from_bytes(bytes([c[1], c[0], c[3], c[2]]), "little"))
+
+
+def _chunks(ds):
+    """(first row, byte offset, size, filter mask) of every allocated chunk of ``ds``, by row."""
+    out = []
+    if hasattr(ds.id, "chunk_iter"):
+        ds.id.chunk_iter(lambda i: out.append((i.chunk_offset[0], i.byte_offset, i.size, i.filter_mask)))
+    else:                                                   # pragma: no cover - older h5py
+        for k in range(ds.id.get_num_chunks()):
+            i = ds.id.get_chunk_info(k)
+            out.append((i.chunk_offset[0], i.byte_offset, i.size, i.filter_mask))
+    return sorted(out)
+
+
+def _bad_chunk_rows(ds, raw_file, rows_below=None):
+    """First rows of the chunks of ``ds`` (those starting below ``rows_below``; all when None) that
+    fail their Fletcher-32 checksum. The raw bytes are read from ``raw_file`` (the HDF5 file opened
+    in binary) and checked without decompressing; a dataset whose pipeline does not end with the
+    Fletcher-32 filter is read through HDF5 instead, which checks it on the way."""
+    dcpl = ds.id.get_create_plist()
+    filters = [dcpl.get_filter(i)[0] for i in range(dcpl.get_nfilters())]
+    step = ds.chunks[0]
+    bad = []
+    for row, offset, size, mask in _chunks(ds):
+        if rows_below is not None and row >= rows_below:
+            continue
+        if filters and filters[-1] == h5py.h5z.FILTER_FLETCHER32 and not mask & (1 << (len(filters) - 1)):
+            raw_file.seek(offset)
+            ok = _fletcher_ok(raw_file.read(size))
+        else:
+            try:
+                ds[row:min(row + step, ds.shape[0])]
+                ok = True
+            except OSError:
+                ok = False
+        if not ok:
+            bad.append(row)
+    return bad
+
+
+def _verify_chunks(f, path, done):
+    """{camera: frames to keep}: for each camera group of the open file ``f`` (at ``path``) that
+    has a chunk failing its Fletcher-32 checksum, the first row of the first bad chunk below
+    ``done[camera]`` (the rows from there are written again), or ``done[camera]`` itself when the
+    only bad chunks are small-dataset chunks past it (they are mended: later checkpoints would
+    read them back). Image chunks past ``done`` are not read: they are written whole again."""
+    rewind = {}
+    with open(path, "rb") as raw:
+        for key, g in f["cameras"].items():
+            d = done[key]
+            first, mend = d, False
+            for name, ds in _chunked_datasets(g):
+                small = name not in L.IMAGE_DATASETS
+                for row in _bad_chunk_rows(ds, raw, None if small else d):
+                    if row < d:
+                        first = min(first, row)
+                    else:
+                        mend = True
+            if first < d or mend:
+                rewind[key] = first
+    return rewind
+
+
+def _rewind(g, row):
+    """Set camera group ``g`` back to ``row`` frames done: every chunk of its small datasets that
+    holds rows ≥ ``row`` is written whole again (rows below ``row`` from the file, the rest at the
+    fill value), so a damaged chunk there is replaced instead of read back; image chunks past
+    ``row`` are written whole again as the frames come."""
+    for name, ds in _chunked_datasets(g):
+        if name in L.IMAGE_DATASETS:
+            continue
+        step = ds.chunks[0]
+        start = row // step * step
+        keep = ds[start:row] if row > start else None
+        for a in range(start, ds.shape[0], step):
+            b = min(a + step, ds.shape[0])
+            block = np.full((b - a,) + ds.shape[1:], ds.fillvalue, dtype=ds.dtype)
+            if a == start and keep is not None:
+                block[:row - start] = keep
+            ds[a:b] = block
+        ds.flush()                      # write the chunk cache now, not when ``ds`` is closed
+    g.attrs["frames_done"] = row
+
+
 def _open_partial(target, meta):
-    """Reopen a .partial file to resume it; raises DatasetError when it cannot be."""
+    """Reopen a .partial file to resume it: same run settings, every counted chunk allocated, and
+    every kept chunk through its Fletcher-32 checksum (a camera with a bad one restarts at that
+    chunk's first frame). Returns (open file, {camera: frame written again from}); raises
+    DatasetError when the file cannot be resumed."""
     try:
-        f = h5py.File(target.partial, "r+")
+        f = h5py.File(target.partial, "r+", rdcc_nbytes=0)
     except OSError as e:
-        raise DatasetError(f"{target.partial}: cannot resume, the partial file does not open ({e}); "
+        raise DatasetError(f"{target.partial}: cannot resume, the partial file does not open ({_one_line(e)}); "
                            "run without resume to start again") from None
-    why = _matches(f, meta, target)
-    if why:
+    try:
+        why = _matches(f, meta, target)
+        if why:
+            raise DatasetError(f"{target.partial}: cannot resume: {why}; run without resume to start again")
+        done = {}
+        for key, g in f["cameras"].items():
+            done[key] = int(g.attrs["frames_done"])
+            for name, ds in _chunked_datasets(g):
+                row = _first_missing_row(ds, done[key])
+                if row is not None:
+                    raise DatasetError(f"{target.partial}: cannot resume: {key}/{name} frame {row} is counted as "
+                                       "written but has no data; run without resume to start again")
+        rewind = _verify_chunks(f, target.partial, done)
+        for key, row in rewind.items():
+            _rewind(f["cameras"][key], row)
+        if rewind:
+            f.flush()
+        rewind = {key: row for key, row in rewind.items() if row < done[key]}
+    except DatasetError:
         f.close()
-        raise DatasetError(f"{target.partial}: cannot resume: {why}; run without resume to start again")
-    for key, g in f["cameras"].items():
-        done = int(g.attrs["frames_done"])
-        for name, ds in _chunked_datasets(g):
-            row = _first_missing_row(ds, done)
-            if row is not None:
-                f.close()
-                raise DatasetError(f"{target.partial}: cannot resume: {key}/{name} frame {row} is counted as "
-                                   "written but has no data; run without resume to start again")
-    return f
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        f.close()
+        raise DatasetError(f"{target.partial}: cannot resume, the partial file is damaged ({_one_line(e)}); "
+                           "run without resume to start again") from None
+    first = {key: target.ranges[key][0] for key in rewind}
+    return f, {key: first[key] + row for key, row in rewind.items()}
 
 
 def _complete_file(target, meta):
-    """True when the target's final file exists, is complete and was made by the same run settings."""
+    """(complete, bad) for the target's final file: complete when it exists, is marked complete,
+    was made by the same run settings and every chunk passes its Fletcher-32 checksum; bad lists
+    (camera, first frame) of the chunks that failed (the file is then written again)."""
     if not target.final.exists():
-        return False
+        return False, []
     try:
         with h5py.File(target.final, "r") as f:
-            return bool(f.attrs.get("complete", False)) and not _matches(f, meta, target)
-    except OSError:
-        return False
+            if not bool(f.attrs.get("complete", False)) or _matches(f, meta, target):
+                return False, []
+            done = {key: int(g.attrs["frames_done"]) for key, g in f["cameras"].items()}
+            bad = _verify_chunks(f, target.final, done)
+    except (OSError, KeyError, ValueError, TypeError):
+        return False, []
+    return not bad, [(key, target.ranges[key][0] + row) for key, row in bad.items()]
 
 
 def _finish(f, path, final):
-    """Mark complete, close, fsync and rename ``path`` to ``final``."""
+    """Mark complete, flush, close, fsync and rename ``path`` to ``final``."""
     f.attrs["complete"] = True
+    f.flush()
     f.close()
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -524,6 +706,81 @@ def _finish(f, path, final):
     finally:
         os.close(fd)
     os.replace(path, final)
+
+
+# --------------------------------------------------------------------------- storage faults
+def _one_line(e):
+    """An exception's message on one line (h5py's messages hold newlines)."""
+    return " ".join(str(e).split())
+
+
+def _errno_of(e):
+    """The errno of an OSError from a failed write (h5py gives it in the message), or None."""
+    if getattr(e, "errno", None):
+        return e.errno
+    m = re.search(r"errno = (\d+)", str(e))
+    return int(m.group(1)) if m else None
+
+
+def _abandon(f):
+    """Close the h5py file ``f`` after a failed write without HDF5 writing anything more to it:
+    its file descriptor is first pointed at /dev/null, so the file on disk keeps the state of the
+    last checkpoint (what ``--resume`` continues from) and HDF5's closing flush cannot fail again
+    (a failed close leaves HDF5 in a state that crashes the interpreter later). Errors on the way
+    are dropped: the write error is the one reported."""
+    try:
+        fd = f.id.get_vfd_handle()
+        null = os.open(os.devnull, os.O_RDWR)
+        try:
+            os.dup2(null, fd)
+        finally:
+            os.close(null)
+    except Exception:
+        pass
+    try:
+        f.close()
+    except Exception:
+        pass
+
+
+def _resumable(path):
+    """Whether the partial file at ``path`` still opens as the state of a checkpoint (a write that
+    failed inside a flush can leave the superblock pointing past the end of the file): it opens,
+    is not complete, and every chunk counted as written is allocated."""
+    try:
+        with h5py.File(path, "r") as f:
+            if bool(f.attrs.get("complete", True)):
+                return False
+            for g in f["cameras"].values():
+                done = int(g.attrs["frames_done"])
+                if any(_first_missing_row(ds, done) is not None for _, ds in _chunked_datasets(g)):
+                    return False
+        return True
+    except Exception:
+        return False
+
+
+def _storage_error(e, path, kept, left=None):
+    """The DatasetError of a failed write to ``path``: one line with the file, the reason and what
+    is left (``kept``: whether the partial file holds the frames of its last checkpoint; ``left``:
+    another account of it, after the hint)."""
+    code = _errno_of(e)
+    reason = os.strerror(code) if code else _one_line(e)
+    if code == errno.ENOSPC:
+        hint = "free some space"
+    elif code == errno.EDQUOT:
+        hint = "raise the quota or free some space"
+    elif code == errno.EFBIG:
+        hint = "use --shard-frames for smaller files"
+    else:
+        hint = "check the disk"
+    if left is not None:
+        left = hint + " and " + left
+    elif kept:
+        left = "the frames of its last checkpoint are kept there: " + hint + " and run again with --resume"
+    else:
+        left = "nothing was kept: " + hint + " and run again"
+    return DatasetError(f"{path}: cannot write ({reason}); no training set was made, {left}")
 
 
 class _Progress:
@@ -573,40 +830,146 @@ def _fill(f, target, session, labels_fn, prog, checkpoint_frames, resumed):
                     if lkey != key or idx != row - (start - first):
                         raise DatasetError(f"labels out of order: expected camera {key} frame {start - first + row}, "
                                            f"got camera {lkey} frame {idx}")
-                    w.write(row, rgb, labels, float(cam.times[first + row]))
+                    with _writing():
+                        w.write(row, rgb, labels, float(cam.times[first + row]))
                     prog.frame()
                     if w.done - w.flushed >= checkpoint_frames:
-                        w.checkpoint()
+                        with _writing():
+                            w.checkpoint()
                         prog.checkpoint()
-        finally:
+        except _WriteError:
+            raise                       # nothing more is written to a file whose writes fail
+        except BaseException:
             try:
-                w.checkpoint()
+                w.checkpoint()          # keep what is done, for --resume
             except Exception:           # keep the original error
                 pass
+            raise
+        with _writing():
+            w.checkpoint()
         if w.done < w.n:
             raise DatasetError(f"labels for camera {key} stopped after frame {first + w.done - 1} of {first + w.n - 1}")
         prog.checkpoint()
 
 
+class _WriteError(Exception):
+    """An error of a write to the file being made: an OSError, or the RuntimeError h5py raises
+    for a failed flush (wrapped, so that an OSError of the labels source or of the frame images
+    is not taken for a failed write)."""
+
+    def __init__(self, error):
+        super().__init__(str(error))
+        self.error = error
+
+
+@contextlib.contextmanager
+def _writing():
+    """Turn an OSError or RuntimeError of the HDF5 writes inside the block into a _WriteError."""
+    try:
+        yield
+    except (OSError, RuntimeError) as e:
+        raise _WriteError(e) from None
+
+
+def _refuse_directories(paths):
+    """DatasetError when one of ``paths`` (files to write) is an existing directory."""
+    for p in paths:
+        if p.is_dir():
+            raise DatasetError(f"{p}: is a directory; the output must name the HDF5 file to write "
+                               f"(e.g. {p / 'train.h5'})")
+
+
+def _write_target(target, session, meta, compression, labels_fn, prog, checkpoint_frames, resume, resumed, repaired):
+    """Write (or resume) one file of the run and rename it into place. A failed write (OSError)
+    becomes one DatasetError naming the partial file (see :func:`_storage_error`)."""
+    f, kept = None, False
+    try:
+        if resume and target.partial.exists():
+            f, rewound = _open_partial(target, meta)
+            kept = True
+            if rewound:
+                repaired[target.final.name] = sorted(rewound.items())
+        else:
+            with _writing():
+                if target.partial.exists():
+                    target.partial.unlink()
+                f = h5py.File(target.partial, "w", rdcc_nbytes=0)
+                _hold_metadata(f)          # nothing reaches the disk before the flush (no torn skeleton)
+                extra = ({"shard_index": target.shard_index, "shard_count": target.shard_count}
+                         if target.shard_count else {"shard_index": -1})
+                _write_skeleton(f, session, meta, target.ranges, _real_dataset_maker(compression), extra)
+                f.flush()
+            kept = True
+        _hold_metadata(f)
+        _fill(f, target, session, labels_fn, prog, checkpoint_frames, resumed)
+        with _writing():
+            _finish(f, target.partial, target.final)
+    except _WriteError as e:
+        if f is not None:
+            _abandon(f)
+        kept = kept and _resumable(target.partial)
+        if not kept and target.partial.exists():
+            target.partial.unlink()
+        raise _storage_error(e.error, target.partial, kept) from None
+    except BaseException:
+        if f is not None:
+            try:
+                f.close()
+            except Exception:             # closing flushes: it can fail for want of space too
+                _abandon(f)
+        raise
+
+
+def _write_master(out, session, meta, targets):
+    """The virtual-dataset master file over the shards ``targets``, renamed into place."""
+    master = _Target(out, {k: (0, len(c)) for k, c in session.cameras.items()})
+    f = None
+    try:
+        with _writing():
+            f = h5py.File(master.partial, "w")
+            _hold_metadata(f)
+            _write_skeleton(f, session, meta, master.ranges,
+                            _virtual_dataset_maker([(t.final.name, t.ranges) for t in targets]),
+                            {"shard_index": -1, "shards": json.dumps([t.final.name for t in targets])})
+            for key, c in session.cameras.items():
+                f["cameras"][key].attrs["frames_done"] = len(c)
+            _finish(f, master.partial, master.final)
+    except _WriteError as e:
+        if f is not None:
+            _abandon(f)
+        if master.partial.exists():
+            master.partial.unlink()
+        raise _storage_error(e.error, master.partial, False,
+                             "run again with --resume (the complete shards are kept)") from None
+
+
 def package_session(session_path, out_path, compression=L.DEFAULT_COMPRESSION, shard_frames=None, resume=False,
-                    labels="pyrender", progress=True, checkpoint_frames=CHECKPOINT_FRAMES):
+                    labels=None, progress=True, checkpoint_frames=CHECKPOINT_FRAMES) -> PackageResult:
     """Package a session (frames + labels) into an HDF5 training set.
 
-    session_path: session.yaml, its folder, or a :class:`pipelines.session.Session`.
+    session_path: session.yaml, its folder, or a :class:`pipelines.io.Session`.
     out_path: the .h5 file to write (with shards: the master; shards are ``<stem>-00000.h5``…
-    beside it). compression: one of gzip (default), lzf, blosc-lz4, zstd, none (see
-    :mod:`pipelines.dataset.layout`). shard_frames: frames per shard, None for one file.
-    resume: continue an interrupted run from its ``.partial`` file (and keep complete shards).
-    labels: a renderer backend of :func:`pipelines.render.render_session` ("pyrender",
-    "raycast") or a callable ``(session, camera_key) -> iterable of (camera_key, frame_index,
-    FrameLabels)`` (frame indices relative to the session it is given). progress: True for a
-    tqdm bar on stderr, False for none, or a callable ``(frames_done, frames_total)`` called
-    after each checkpoint. checkpoint_frames: frames between flushes.
-    Returns a :class:`PackageResult`. Layout and write protocol: module docstrings.
+    beside it); an existing directory is refused at once. compression: one of gzip (default),
+    lzf, blosc-lz4, zstd, none (see :mod:`pipelines.dataset.layout`). shard_frames: frames per
+    shard, None for one file. resume: continue an interrupted run from its ``.partial`` file (and
+    keep complete shards), after checking the Fletcher-32 checksum of every chunk it keeps.
+    labels: the labels source, a callable ``(session, camera_key) -> iterable of (camera_key,
+    frame_index, FrameLabels)`` (frame indices relative to the session it is given), e.g.
+    ``pipelines.render.session_labels("pyrender")`` (what ``ambfpp package`` passes); its
+    ``labels_source`` attribute, when it has one, is the name recorded in the file (else its
+    module and qualified name). progress: True for a tqdm bar on stderr, False for none, or a
+    callable ``(frames_done, frames_total)`` called after each checkpoint. checkpoint_frames:
+    frames between flushes.
+    Returns a :class:`PackageResult`. Raises DatasetError for bad arguments, a partial file that
+    cannot be resumed, or a failed write (disk full: one line naming the file, no final file).
+    Layout and write protocol: module docstrings.
     """
-    from ..session import Session, read_session
     t0 = time.perf_counter()
-    session = session_path if isinstance(session_path, Session) else read_session(session_path)
+    out = Path(out_path)
+    _refuse_directories([out, out.with_name(out.name + ".partial")])
+    if labels is None:
+        raise DatasetError("labels: no labels source given (e.g. pipelines.render.session_labels('pyrender'))")
+    labels_fn, labels_source = _labels_function(labels)
     if compression not in L.COMPRESSIONS:
         raise DatasetError(f"unknown compression {compression!r}; expected one of {', '.join(L.COMPRESSIONS)}")
     compression_kwargs(compression, 1)                  # fails early when hdf5plugin is missing
@@ -614,54 +977,43 @@ def package_session(session_path, out_path, compression=L.DEFAULT_COMPRESSION, s
         raise DatasetError(f"shard_frames must be a positive integer or None, got {shard_frames!r}")
     if not isinstance(checkpoint_frames, int) or checkpoint_frames < 1:
         raise DatasetError(f"checkpoint_frames must be a positive integer, got {checkpoint_frames!r}")
+    if isinstance(session_path, (str, bytes, os.PathLike)):
+        from ..io import read_session
+        session = read_session(session_path)
+    else:
+        session = session_path
     empty = [k for k, c in session.cameras.items() if len(c) == 0]
     if empty:
         raise DatasetError(f"session {session.name}: camera(s) {', '.join(empty)} have no frames")
-    labels_fn, labels_source = _labels_function(labels)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
     meta = _root_meta(session, compression, labels_source, shard_frames)
     targets = _targets(out, session, shard_frames)
+    _refuse_directories([p for t in targets for p in (t.final, t.partial)])
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DatasetError(f"{out.parent}: cannot make the output folder ({e.strerror or _one_line(e)})") from None
     total = sum(len(c) for c in session.cameras.values())
     prog = _Progress(total, progress, f"package {session.name}")
-    resumed = {}
+    resumed, repaired = {}, {}
     try:
         for target in targets:
-            if resume and not target.partial.exists() and _complete_file(target, meta):
-                for key, (a, b) in target.ranges.items():
-                    resumed[key] = resumed.get(key, 0) + (b - a)
-                    prog.skip(b - a)
-                continue
-            if resume and target.partial.exists():
-                f = _open_partial(target, meta)
-            else:
-                if target.partial.exists():
-                    target.partial.unlink()
-                f = h5py.File(target.partial, "w")
-                extra = ({"shard_index": target.shard_index, "shard_count": target.shard_count}
-                         if target.shard_count else {"shard_index": -1})
-                _write_skeleton(f, session, meta, target.ranges, _real_dataset_maker(compression), extra)
-                f.flush()
-            _hold_metadata(f)
-            try:
-                _fill(f, target, session, labels_fn, prog, checkpoint_frames, resumed)
-            except BaseException:
-                f.close()
-                raise
-            _finish(f, target.partial, target.final)
+            if resume and not target.partial.exists():
+                complete, bad = _complete_file(target, meta)
+                if complete:
+                    for key, (a, b) in target.ranges.items():
+                        resumed[key] = resumed.get(key, 0) + (b - a)
+                        prog.skip(b - a)
+                    continue
+                if bad:                  # a kept shard that fails its checksums is written again, whole
+                    repaired[target.final.name] = sorted((key, a) for key, (a, b) in target.ranges.items())
+            _write_target(target, session, meta, compression, labels_fn, prog, checkpoint_frames, resume, resumed,
+                          repaired)
     finally:
         prog.close()
     shards = []
     if shard_frames:
         shards = [t.final for t in targets]
-        master = _Target(out, {k: (0, len(c)) for k, c in session.cameras.items()})
-        f = h5py.File(master.partial, "w")
-        _write_skeleton(f, session, meta, master.ranges,
-                        _virtual_dataset_maker([(t.final.name, t.ranges) for t in targets]),
-                        {"shard_index": -1, "shards": json.dumps([t.final.name for t in targets])})
-        for key, c in session.cameras.items():
-            f["cameras"][key].attrs["frames_done"] = len(c)
-        _finish(f, master.partial, master.final)
+        _write_master(out, session, meta, targets)
     size = sum(p.stat().st_size for p in [out, *shards])
     return PackageResult(out, shards, {k: len(c) for k, c in session.cameras.items()}, compression, size,
-                         time.perf_counter() - t0, prog.written, resumed)
+                         time.perf_counter() - t0, prog.written, resumed, repaired)

@@ -70,8 +70,8 @@ def read_windows(path):
     ``name``; '#' comments. Returns a list of (name or None, t_start, t_end). Errors name the line."""
     import csv
     from ..errors import FileFormatError
-    from ..io import _read_lines
-    rows = [(n, ln) for n, ln in enumerate(_read_lines(path), 1) if ln.strip() and not ln.lstrip().startswith("#")]
+    from ..io import read_lines
+    rows = [(n, ln) for n, ln in enumerate(read_lines(path), 1) if ln.strip() and not ln.lstrip().startswith("#")]
     if not rows:
         raise FileFormatError(path, None, "empty: expected a header t_start,t_end[,name]")
     header = [h.strip() for h in next(csv.reader([rows[0][1]]))]
@@ -99,8 +99,8 @@ def read_windows(path):
 def _read_named_points(path):
     """name → (3,) m from a CSV with ``name,x,y,z`` (``# units:`` as :func:`pipelines.io.read_points`)."""
     from ..errors import FileFormatError
-    from ..io import _read_length_table
-    P, names = _read_length_table(path, ("x", "y", "z"), "name")
+    from ..io import read_length_table
+    P, names = read_length_table(path, ("x", "y", "z"), "name")
     if names is None:
         raise FileFormatError(path, None, "expected a 'name' column (name,x,y,z) to pair the landmarks by name")
     return dict(zip(names, P))
@@ -120,12 +120,11 @@ def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.
     import csv
     import io as _io
     from ..io import PointPairs, atomic_write, read_transform_yaml, write_point_pairs, write_points
-    from ..sync.streams import HIDDEN_STAMP, read_tracker_tum
+    from ..io import read_tum
 
     def visible(path):
-        traj = read_tracker_tum(path)
-        keep = traj.times != HIDDEN_STAMP
-        return traj.times[keep], traj.T[keep]
+        traj = read_tum(path)                  # visible poses only (the stamp-0 rule of pipelines.io.tum)
+        return traj.times, traj.T
     t_p, T_p = visible(pointer_tum)
     if len(t_p) == 0:
         raise RegistrationError(f"{pointer_tum}: no visible pointer pose")

@@ -24,57 +24,17 @@ from pathlib import Path
 import numpy as np
 
 from .. import geometry
-from ..errors import FileFormatError, RegistrationError
-from ..io import UNIT_SCALE, TransformRecord, read_points
+from ..errors import RegistrationError
+from ..io import TransformRecord, read_points
+from ..io.mesh import MESH_SUFFIXES, load_mesh  # noqa: F401  (the mesh reader lives in pipelines.io)
 from .points import register_rigid
 
-#: mesh file types load_mesh reads
-MESH_SUFFIXES = (".stl", ".ply", ".obj", ".off")
 #: two solutions closer than this (m, rad) count as the same pose
 AGREE_TRANSLATION_M = 1e-3
 AGREE_ROTATION_RAD = np.deg2rad(1.0)
 
 
 # --------------------------------------------------------------------------- files
-def load_mesh(path, units="m"):
-    """Read a triangle mesh (STL, PLY, OBJ, OFF) as an open3d legacy ``TriangleMesh`` in metres.
-
-    path: the file; units: 'm' or 'mm', the unit of the file's coordinates. Duplicated vertices
-    are merged and degenerate triangles removed; triangle and vertex normals are computed.
-    A missing or unreadable file, an unknown suffix, a file with no triangles or with NaN
-    coordinates raises :class:`FileFormatError` naming the file.
-    """
-    import open3d as o3d
-
-    path = Path(path)
-    if units not in UNIT_SCALE:
-        raise FileFormatError(path, None, f"mesh units: expected one of {sorted(UNIT_SCALE)}, got {units!r}")
-    if path.suffix.lower() not in MESH_SUFFIXES:
-        raise FileFormatError(path, None,
-                              f"unknown mesh type {path.suffix!r} (expected one of {', '.join(MESH_SUFFIXES)})")
-    if not path.is_file():
-        raise FileFormatError(path, None, "no such mesh file")
-    if path.stat().st_size == 0:
-        raise FileFormatError(path, None, "mesh file is empty")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
-    if len(mesh.triangles) == 0:
-        raise FileFormatError(path, None, f"no triangles read ({len(mesh.vertices)} vertices): "
-                                          "not a triangle mesh, or a point cloud")
-    V = np.asarray(mesh.vertices)
-    if not np.all(np.isfinite(V)):
-        raise FileFormatError(path, None, "mesh has NaN or infinite vertex coordinates")
-    mesh.vertices = o3d.utility.Vector3dVector(V * UNIT_SCALE[units])
-    mesh.remove_duplicated_vertices()
-    mesh.remove_degenerate_triangles()
-    mesh.remove_unreferenced_vertices()
-    if len(mesh.triangles) == 0:
-        raise FileFormatError(path, None, "all triangles are degenerate (zero area)")
-    mesh.compute_triangle_normals()
-    mesh.compute_vertex_normals()
-    return mesh
-
-
 def tip_points_from_poses(T_tracker_tool, tip_tool):
     """Pointer tip positions in the tracker frame: ``p_i = T_tracker_tool[i] @ tip_tool``.
 

@@ -13,8 +13,12 @@ from .. import geometry
 from ..errors import RegistrationError
 from ..io import TransformRecord
 
-#: relative singular value below which a point set counts as collinear / coplanar
-DEGENERACY_TOL = 1e-9
+#: relative singular value below which a point set counts as collinear / coplanar: a condition
+#: number above 1e6 means the spread across the thinnest direction is below what the input's
+#: precision resolves (9 decimals over a few centimetres is already 1e-7 relative)
+DEGENERACY_TOL = 1e-6
+#: coordinates beyond this (metres) are refused as physically absurd (a unit slip, or garbage)
+MAX_COORDINATE_M = 1e4
 
 
 @dataclass
@@ -104,6 +108,10 @@ def _prepare(src, dst, weights, min_points, method):
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         rows = np.flatnonzero(~(np.isfinite(a).all(1) & np.isfinite(b).all(1)))
         raise RegistrationError(f"{method}: NaN or infinity in point(s) {rows[:10].tolist()}")
+    big = np.flatnonzero((np.abs(a) > MAX_COORDINATE_M).any(1) | (np.abs(b) > MAX_COORDINATE_M).any(1))
+    if big.size:
+        raise RegistrationError(f"{method}: coordinates beyond {MAX_COORDINATE_M:g} m in point(s) {big[:10].tolist()}; "
+                                "the points are in metres (a file in mm says so with '# units: mm')")
     if weights is None:
         w = np.ones(len(a))
     else:
@@ -129,7 +137,9 @@ def _check_rank(centred, w, need, method, which):
     rank = int(np.sum(s > DEGENERACY_TOL * s[0])) if s[0] > 0 else 0
     if rank < need:
         shape = ("all at one location", "collinear", "coplanar")[rank]
-        raise RegistrationError(f"{method}: {which} points are {shape}; the transform is not determined "
+        cond = s[0] / s[need - 1] if s[need - 1] > 0 else float("inf")
+        raise RegistrationError(f"{method}: {which} points are {shape}: condition number {cond:.3g} > "
+                                f"{1 / DEGENERACY_TOL:.0e}, so the transform is not determined "
                                 f"(singular values {np.array2string(s, precision=3)})")
     return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 

@@ -66,13 +66,17 @@ folder); ``camera_key`` None renders every camera in turn, else only that one; `
 only the pixel rectangle covering the present objects (same labels, faster); ``progress``
 shows a tqdm bar on stderr. Frames are rendered in order; images are not read.
 
-Modules: :mod:`.labels` (FrameLabels, CameraPlan/camera_plan, LabelRenderer, render_session;
-the rendering method), :mod:`.backends` (pyrender / raycast), :mod:`.overlay` (draw_overlay,
+``session_labels(backend)`` is the labels source that :func:`pipelines.dataset.package_session`
+takes (what ``ambfpp package --backend`` passes): the packager never imports the renderer.
+
+Modules: :mod:`.labels` (FrameLabels, CameraPlan/camera_plan, LabelRenderer, render_session,
+session_labels; the rendering method), :mod:`.backends` (pyrender / raycast), :mod:`.overlay` (draw_overlay,
 write_overlays: contour previews on the real frames), :mod:`.export` (render_to_folder: the
 files of ``ambfpp render`` and their layout). Importing this package needs only numpy (and
 scipy through :mod:`pipelines.geometry`); OpenCV, open3d and pyrender load when used.
 """
 
 from .export import render_to_folder  # noqa: F401
-from .labels import CameraPlan, FrameLabels, LabelRenderer, camera_plan, render_session  # noqa: F401
+from .labels import (CameraPlan, FrameLabels, LabelRenderer, SessionLabels, camera_plan, render_session,  # noqa: F401
+                     session_labels)
 from .overlay import draw_overlay, write_overlays  # noqa: F401

@@ -276,9 +276,9 @@ class LabelRenderer:
     @classmethod
     def from_session(cls, session, backend="pyrender", roi=True):
         """A renderer for the objects of a :class:`pipelines.session.Session` (meshes read with
-        :func:`pipelines.registration.phantom.load_mesh` in the session's units)."""
+        :func:`pipelines.io.mesh.load_mesh` in the session's units)."""
         from ..io import UNIT_SCALE
-        from ..registration.phantom import load_mesh
+        from ..io.mesh import load_mesh
         meshes = []
         for obj in session.objects.values():
             units = next((u for u, s in UNIT_SCALE.items() if s == obj.scale), None)
@@ -488,7 +488,7 @@ class LabelRenderer:
 
 def _as_session(session):
     if isinstance(session, (str, bytes)) or hasattr(session, "__fspath__"):
-        from ..session import read_session
+        from ..io import read_session
         return read_session(session)
     return session
 
@@ -524,3 +524,30 @@ def render_session(session, camera_key=None, backend="pyrender", roi=True, progr
                     yield key, i, labels
     finally:
         renderer.close()
+
+
+class SessionLabels:
+    """A labels source for the packager (:func:`pipelines.dataset.package_session`): called with
+    ``(session, camera_key)`` it yields ``(camera_key, frame_index, FrameLabels)`` for every frame
+    of that camera, rendered by :func:`render_session` with ``backend`` (no progress bar).
+    ``labels_source`` (the backend name) is what the training set records, and what ``--resume``
+    compares. The packager takes labels this way, and never imports the renderer itself."""
+
+    def __init__(self, backend: str = "pyrender", roi: bool = True):
+        self.backend, self.roi = str(backend), bool(roi)
+        self.labels_source = self.backend
+
+    def __call__(self, session, camera_key: str):
+        return render_session(session, camera_key=camera_key, backend=self.backend, roi=self.roi, progress=False)
+
+    def __repr__(self):
+        return f"SessionLabels({self.backend!r}, roi={self.roi})"
+
+
+def session_labels(backend: str = "pyrender", roi: bool = True) -> SessionLabels:
+    """The labels source of :func:`pipelines.dataset.package_session` that renders with
+    ``backend`` ('pyrender' or 'raycast'); see :class:`SessionLabels`."""
+    from .backends import BACKENDS
+    if backend not in BACKENDS:
+        raise RenderError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    return SessionLabels(backend, roi)

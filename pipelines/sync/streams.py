@@ -1,28 +1,28 @@
 """Timestamped pose streams as the sync stage sees them: visible samples only, and where one
 may interpolate between them.
 
-A tracker pose whose stamp is 0 means "tool not visible" (the Atracsys ROS bridge still
-publishes it, with ``header.stamp`` = 0): such a sample is never used as a pose. Its position
-in the recorded order still says something: the tool was hidden between the visible samples
-on either side, so no pose may be interpolated across it. When poses come from a TUM file the
-hidden samples may simply be missing; the spacing check (``max_gap_s``) then catches the hole.
+A tracker pose whose stamp is 0 means "tool not visible" (the stamp-0 rule, stated once in
+:mod:`pipelines.io.tum`): such a sample is never used as a pose. Its position in the recorded
+order still says something: the tool was hidden between the visible samples on either side, so
+no pose may be interpolated across it. When poses come from a TUM file the hidden samples may
+simply be missing; the spacing check (``max_gap_s``) then catches the hole.
 
-Readers for the command line: :func:`read_tracker_tum` (a TUM file that may hold stamp-0
-lines) and :func:`read_frame_times` (a CSV of frame timestamps).
+The readers live in :mod:`pipelines.io`: :func:`read_tracker_tum` here is
+``pipelines.io.read_tum(path, keep_hidden=True)``; :func:`read_frame_times` is
+:func:`pipelines.io.read_frame_times`.
 """
 
-import csv
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .. import geometry
-from ..errors import FileFormatError, GeometryError, SyncError
-from ..io import PoseTrajectory, read_tum
+from ..errors import GeometryError, SyncError
+from ..io import HIDDEN_STAMP, FrameTimes, read_frame_times, read_tum, visible_mask
+from ..io import poses_at_times as poses_at_frames
 
-#: the stamp of a sample whose tool was not visible
-HIDDEN_STAMP = 0.0
+__all__ = ["HIDDEN_STAMP", "FrameTimes", "read_frame_times", "poses_at_frames", "read_tracker_tum", "match_stamps",
+           "pose_stream", "PoseStream", "pair_poses_by_time", "PosePairing", "STATUSES"]
 #: default largest spacing of two samples one may interpolate between, as a multiple of the
 #: stream's median spacing (2.5: one lost sample is bridged, two are not)
 GAP_FACTOR = 2.5
@@ -53,19 +53,6 @@ def match_stamps(times_a, times_b, max_dt):
             used_a[i] = used_b[j] = True
             pairs.append((i, j))
     return np.array(sorted(pairs), dtype=int).reshape(-1, 2)
-
-
-def poses_at_frames(frame_times, pose_times, T, tol_s=1e-6):
-    """(F, 4, 4) poses for the frame times from a paired TUM (poses written at the frame times
-    of the paired frames, in time order): NaN where a frame has no pose within ``tol_s``."""
-    out = np.full((len(frame_times), 4, 4), np.nan)
-    nearest = np.searchsorted(pose_times, frame_times)
-    for k, (t, i) in enumerate(zip(frame_times, nearest)):
-        for c in (i - 1, i):
-            if 0 <= c < len(pose_times) and abs(pose_times[c] - t) <= tol_s:
-                out[k] = T[c]
-                break
-    return out
 
 
 STATUS_OK = "ok"
@@ -138,7 +125,7 @@ def pose_stream(times, T, max_gap_s=None, name="stream"):
         raise SyncError(f"{name}: expected times (N,) and poses (N, 4, 4), got {t.shape} and {T.shape}")
     if not np.all(np.isfinite(t)):
         raise SyncError(f"{name}: {np.count_nonzero(~np.isfinite(t))} timestamps are NaN or infinite")
-    hidden = t == HIDDEN_STAMP
+    hidden = ~visible_mask(t)
     vis = np.flatnonzero(~hidden)
     if len(vis) < 2:
         raise SyncError(f"{name}: {len(vis)} visible samples (of {len(t)}; stamp 0 = hidden), need at least 2")
@@ -162,103 +149,13 @@ def pose_stream(times, T, max_gap_s=None, name="stream"):
 
 
 # --------------------------------------------------------------------------- readers
-def _content_lines(path):
-    """(line number, text) of the non-empty, non-comment lines of a text file."""
-    try:
-        lines = Path(path).read_text().splitlines()
-    except UnicodeDecodeError as e:
-        raise FileFormatError(path, None, f"not a text file ({e.reason})") from None
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    return [(n, s.strip()) for n, s in enumerate(lines, 1) if s.strip() and not s.strip().startswith("#")]
-
-
-def _is_hidden_line(text):
-    try:
-        return float(text.replace(",", " ").split()[0]) == HIDDEN_STAMP
-    except (ValueError, IndexError):
-        return False
-
-
 def read_tracker_tum(path):
-    """Read a tracker TUM file (``t tx ty tz qx qy qz qw``, s, m) that may hold hidden samples.
-
-    A line whose stamp is 0 is a hidden sample, whatever its pose columns hold (the bridge may
-    write zeros, which are no quaternion): it is kept, in file order, as time 0 with an
-    identity pose, so :func:`pose_stream` knows where the tool was hidden. Any other malformed
-    line raises FileFormatError (file, line, reason). Returns a
-    :class:`pipelines.io.PoseTrajectory` (``skipped`` is empty).
-    """
-    traj = read_tum(path, skip_invalid=True)
-    bad = dict(traj.skipped)
-    times, T = [], []
-    kept = iter(zip(traj.times, traj.T))
-    for lineno, text in _content_lines(path):
-        if lineno in bad:
-            if not _is_hidden_line(text):
-                raise FileFormatError(path, lineno, bad[lineno])
-            times.append(HIDDEN_STAMP)
-            T.append(np.eye(4))
-        else:
-            ti, Ti = next(kept)
-            times.append(ti)
-            T.append(Ti if ti != HIDDEN_STAMP else np.eye(4))
-    return PoseTrajectory(np.array(times), np.array(T), [])
-
-
-@dataclass
-class FrameTimes:
-    """Frame timestamps: ``index`` (N,) int frame numbers, ``times`` (N,) seconds."""
-
-    index: np.ndarray
-    times: np.ndarray
-
-    def __len__(self):
-        return len(self.times)
-
-
-def read_frame_times(path):
-    """Read frame timestamps from a CSV file.
-
-    Either a header naming a ``frame_time`` column (seconds) and optionally a ``frame_index``
-    column (integers; default: the row number from 0) — the frame index CSV that
-    :func:`pipelines.sync.write_frame_index` writes reads back this way — or no header and one
-    time per line. ``#`` lines are comments. Returns :class:`FrameTimes`; raises FileFormatError
-    naming the line on anything else.
-    """
-    rows = _content_lines(path)
-    if not rows:
-        raise FileFormatError(path, None, "no frame times (expected a 'frame_time' column or one time per line)")
-    first = [c.strip() for c in next(csv.reader([rows[0][1]]))]
-    try:
-        float(first[0])
-        header = None
-    except ValueError:
-        header = first
-    if header is not None:
-        if "frame_time" not in header:
-            raise FileFormatError(path, rows[0][0], f"header must name a 'frame_time' column, got {','.join(header)}")
-        tcol = header.index("frame_time")
-        icol = header.index("frame_index") if "frame_index" in header else None
-        rows = rows[1:]
-    else:
-        tcol, icol = 0, None
-    width = len(header) if header is not None else 1
-    index, times = [], []
-    for k, (lineno, text) in enumerate(rows):
-        fields = [c.strip() for c in next(csv.reader([text]))]
-        if len(fields) != width:
-            raise FileFormatError(path, lineno, f"expected {width} field(s), got {len(fields)}")
-        try:
-            times.append(float(fields[tcol]))
-            index.append(int(fields[icol]) if icol is not None else k)
-        except ValueError:
-            raise FileFormatError(path, lineno, f"expected a number, got {text!r}") from None
-        if not np.isfinite(times[-1]):
-            raise FileFormatError(path, lineno, f"frame_time must be finite, got {fields[tcol]!r}")
-    if not times:
-        raise FileFormatError(path, None, "no frame times after the header")
-    return FrameTimes(np.array(index, dtype=np.int64), np.array(times))
+    """Read a tracker TUM file (``t tx ty tz qx qy qz qw``, s, m) that may hold hidden samples:
+    :func:`pipelines.io.read_tum` with ``keep_hidden=True``. A stamp-0 line is kept, in file
+    order, as time 0 with an identity pose, so :func:`pose_stream` knows where the tool was
+    hidden; any other malformed line, or visible stamps out of order, raises FileFormatError
+    (file, line, reason). Returns a :class:`pipelines.io.PoseTrajectory`."""
+    return read_tum(path, keep_hidden=True)
 
 
 # --------------------------------------------------------------------------- pose pairing by time (hand-eye input)
@@ -306,26 +203,28 @@ def _smallest_gap(ta, tb):
 
 
 def pair_poses_by_time(times_a: np.ndarray, T_a: np.ndarray, times_b: np.ndarray, T_b: np.ndarray,
-                       tolerance_s: float) -> "PosePairing":
+                       tolerance_s: float, names: tuple = ("a", "b")) -> "PosePairing":
     """Pair two timestamped pose streams by nearest timestamp within ``tolerance_s`` seconds.
 
     times_a (Na,), T_a (Na, 4, 4), times_b (Nb,), T_b (Nb, 4, 4). Poses stamped 0 are
     "not visible" and dropped. Pairs are matched one to one by
     :func:`pipelines.sync.streams.match_stamps` (within tolerance_s, closest first). Pairs come
-    out in the order of stream a. Returns a :class:`PosePairing` with the unmatched counts of both
-    sides. Raises SyncError if nothing pairs (reports the smallest gap seen).
+    out in the order of stream a. names: what the two streams are called in messages (e.g. their
+    files). Returns a :class:`PosePairing` with the unmatched counts of both sides. Raises
+    SyncError if nothing pairs (reports the smallest gap seen).
     """
-    ta, Ta = _check_stream(times_a, T_a, "a")
-    tb, Tb = _check_stream(times_b, T_b, "b")
+    na, nb = (str(n) for n in names)
+    ta, Ta = _check_stream(times_a, T_a, na)
+    tb, Tb = _check_stream(times_b, T_b, nb)
     if not tolerance_s > 0:
         raise SyncError(f"pairing: tolerance_s must be > 0, got {tolerance_s}")
-    va, vb = np.flatnonzero(ta != 0), np.flatnonzero(tb != 0)
+    va, vb = np.flatnonzero(visible_mask(ta)), np.flatnonzero(visible_mask(tb))
     if len(va) == 0 or len(vb) == 0:
-        raise SyncError(f"pairing: no visible poses (nonzero stamps): {len(va)} in a, {len(vb)} in b")
+        raise SyncError(f"pairing: no visible poses (nonzero stamps): {len(va)} in {na}, {len(vb)} in {nb}")
     pairs = match_stamps(ta[va], tb[vb], tolerance_s)
     if len(pairs) == 0:
-        raise SyncError(f"pairing: no pose pairs within {tolerance_s:g} s; the smallest time gap is "
-                               f"{_smallest_gap(ta[va], tb[vb]):.6g} s (are the clocks offset?)")
+        raise SyncError(f"pairing {na} with {nb}: no pose pairs within {tolerance_s:g} s; the smallest time gap is "
+                        f"{_smallest_gap(ta[va], tb[vb]):.6g} s (are the clocks offset?)")
     ia, ib = va[pairs[:, 0]], vb[pairs[:, 1]]
     return PosePairing(T_a=Ta[ia], T_b=Tb[ib], times_a=ta[ia], times_b=tb[ib], index_a=ia, index_b=ib,
                        dt=tb[ib] - ta[ia], unmatched_a=int(len(va) - len(ia)), unmatched_b=int(len(vb) - len(ib)),

@@ -12,14 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
-from ..errors import AmbfppError
+from ..errors import VideoError  # noqa: F401  (re-exported: pipelines.video.deinterlace.VideoError)
 
 #: comb ratio above which a frame is called interlaced (progressive frames stay well below 1)
 COMB_THRESHOLD = 1.5
-
-
-class VideoError(AmbfppError):
-    """Video input that cannot be read or processed."""
 
 
 def _gray(frame):

@@ -4,14 +4,13 @@ Every source yields :class:`Frame` objects in time order: index, time (s), image
 H×W or H×W×3 BGR, as OpenCV reads it) and a name usable as a file stem.
 """
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import FileFormatError
-from .deinterlace import VideoError
+from ..errors import VideoError
+from ..io.frames import read_frames_csv  # noqa: F401  (the frames CSV reader lives in pipelines.io)
 
 
 @dataclass
@@ -70,31 +69,3 @@ def iter_frames(source, topic=None, fps=None, warn=print):
             raise VideoError(f"{source}: no frames could be decoded")
     else:
         raise VideoError(f"{source}: no such file or folder")
-
-
-def read_frames_csv(path):
-    """Frames CSV with columns ``file`` (image path, relative to the CSV's folder) and
-    ``frame_time`` (s), as ``ambfpp video deinterlace`` writes it. Returns (paths, times)."""
-    path = Path(path)
-    try:
-        text = path.read_text().splitlines()
-    except OSError as e:
-        raise FileFormatError(path, None, e.strerror or str(e)) from None
-    rows = [(i, line) for i, line in enumerate(text, 1) if line.strip() and not line.lstrip().startswith("#")]
-    if not rows:
-        raise FileFormatError(path, None, "empty: expected a header with file,frame_time")
-    header = [h.strip() for h in next(csv.reader([rows[0][1]]))]
-    for col in ("file", "frame_time"):
-        if col not in header:
-            raise FileFormatError(path, rows[0][0], f"header is missing column {col} (got {','.join(header)})")
-    files, times = [], []
-    for lineno, line in rows[1:]:
-        r = next(csv.reader([line]))
-        if len(r) != len(header):
-            raise FileFormatError(path, lineno, f"expected {len(header)} fields, got {len(r)}")
-        try:
-            times.append(float(r[header.index("frame_time")]))
-        except ValueError:
-            raise FileFormatError(path, lineno, f"frame_time: expected a number, got {r[header.index('frame_time')]!r}") from None
-        files.append(path.parent / r[header.index("file")].strip())
-    return files, np.array(times)

@@ -157,10 +157,10 @@ def write_synthetic_session(root, n_frames=6, size=(640, 480), stereo=False, see
     frames of ``size`` (W, H), poses at the frame times; the drill is untracked in the frames
     ``untracked`` (indices). Returns the path of session.yaml."""
     import cv2
-    import yaml
 
     from .. import geometry as g
-    from ..io import CameraModel, write_camera_yaml, write_tum
+    from ..io import (CameraModel, write_camera_yaml, write_frames_csv, write_session_yaml, write_stereo_yaml,
+                      write_tum)
     root = Path(root)
     W, H = size
     K = np.array([[820.0, 0, W / 2 - 18.7], [0, 790.0, H / 2 + 17.8], [0, 0, 1]])
@@ -185,11 +185,9 @@ def write_synthetic_session(root, n_frames=6, size=(640, 480), stereo=False, see
     for c, (key, T_c_left) in enumerate(cams.items()):
         (root / key).mkdir(exist_ok=True)
         write_camera_yaml(root / "calib" / f"{key}.yaml", CameraModel(K, [-0.05, 0.01, 0.0003, -0.0002, 0.0], W, H, name=key))
-        rows = ["file,frame_time"]
         for i, t in enumerate(times):
             cv2.imwrite(str(root / key / f"f{i:04d}.png"), textured_frame(H, W, i, seed + c)[:, :, ::-1])
-            rows.append(f"f{i:04d}.png,{float(t)!r}")
-        (root / key / "frames.csv").write_text("\n".join(rows) + "\n")
+        write_frames_csv(root / key / "frames.csv", [f"f{i:04d}.png" for i in range(len(times))], times)
         write_tum(root / "poses" / f"{key}_drill.tum", times[keep], (T_c_left @ T_dr)[keep])
         write_tum(root / "poses" / f"{key}_phantom.tum", times, T_c_left @ T_ph)
         doc["cameras"][key] = {"camera": f"calib/{key}.yaml", "frames": f"{key}/frames.csv"}
@@ -201,7 +199,6 @@ def write_synthetic_session(root, n_frames=6, size=(640, 480), stereo=False, see
               "E": (g.skew(T) @ R).tolist(), "F": np.eye(3).tolist(), "baseline_m": float(np.linalg.norm(T)),
               "R1": np.eye(3).tolist(), "R2": np.eye(3).tolist(), "P1": np.hstack([K, np.zeros((3, 1))]).tolist(),
               "P2": np.hstack([K, np.zeros((3, 1))]).tolist(), "Q": np.eye(4).tolist(), "rms_px": 0.0, "n_pairs": 0}
-        (root / "calib" / "stereo.yaml").write_text(yaml.safe_dump(st, sort_keys=False))
+        write_stereo_yaml(root / "calib" / "stereo.yaml", st)
         doc["stereo"] = "calib/stereo.yaml"
-    (root / "session.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
-    return root / "session.yaml"
+    return write_session_yaml(root / "session.yaml", doc)

@@ -13,7 +13,7 @@ method: ground truth
 n_samples: 408
 residuals: {}
 generator:
-  script: datasets/haptic_tracker/make_haptic_tracker.py
+  module: pipelines.samples.haptic_tracker
   seed: 20180611
   groups: 68
   points_per_group: 6

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import geometry
-from .deinterlace import VideoError
+from ..errors import VideoError
 
 
 def weave_fields(first, second, top_first=True):

@@ -1,6 +1,6 @@
 """``ambfpp demo``: the whole chain on the synthetic rig session, judged against its ground truth.
 
-The sample session (``datasets/make_sample_session.py``: a tracker, a stereo microscope with a
+The sample session (:mod:`pipelines.samples.rig_session`: a tracker, a stereo microscope with a
 marker, a drill, a phantom and a pointer, recorded as ROS 1 bags; generated on first use and
 cached) is processed with the public command line only, one ``ambfpp`` call per step:
 
@@ -31,7 +31,6 @@ summary table is printed. Reference figures: the reference tracked-microscope sy
 
 import contextlib
 import html
-import importlib.util
 import io
 import json
 import os
@@ -44,11 +43,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .errors import AmbfppError
+from ..errors import AmbfppError
+from .haptic_tracker import SAMPLE_DIR
 
-REPO = Path(__file__).resolve().parents[1]
-GENERATOR = REPO / "datasets" / "make_sample_session.py"
-SAMPLE_DIR = REPO / "datasets" / "haptic_tracker"
 LEFT_TOPIC = "/microscope/left/image_raw/compressed"
 RIGHT_TOPIC = "/microscope/right/image_raw/compressed"
 TARGETS = {"translation_median_mm": 0.3, "rotation_median_deg": 0.3, "iou_median": 0.97}
@@ -69,11 +66,9 @@ class Stage:
 
 
 def load_generator():
-    """The sample-session generator module (datasets/make_sample_session.py)."""
-    spec = importlib.util.spec_from_file_location("ambfpp_sample_session", GENERATOR)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    """The sample-session generator module, :mod:`pipelines.samples.rig_session`."""
+    from . import rig_session
+    return rig_session
 
 
 class _Runner:
@@ -86,7 +81,7 @@ class _Runner:
         self.log.write_text("")
 
     def cli(self, stage, *argv):
-        from .cli import main
+        from ..cli import main
         argv = [os.fspath(a) if isinstance(a, Path) else str(a) for a in argv]
         here = os.path.abspath(self.out)               # paths shown relative to the report
         topics = {"--topic", "--left-topic", "--right-topic"}
@@ -127,7 +122,7 @@ def _sigmas(cov):
 
 
 def _transform_rows(label, T_est, T_true, cov=None):
-    from .geometry import pose_error
+    from ..geometry import pose_error
     s_t, s_r = _sigmas(cov)
     dt, dr = pose_error(T_est, T_true)
     return [(f"{label} translation", f"{np.linalg.norm(T_est[:3, 3]) * 1e3:.3f} mm (‖t‖)",
@@ -151,7 +146,7 @@ def _stage_export(run, ses, work):
 
 
 def _stage_stereo(run, ses, work, gt):
-    from .io import read_camera_yaml, read_transform_yaml
+    from ..io import read_camera_yaml, read_transform_yaml
     with run.stage("stereo calibration (calibrate stereo)") as st:
         out = work / "calib"
         text = run.cli(st, "video", "deinterlace", ses / "calibration.bag", "--topic", LEFT_TOPIC, "--detect-only",
@@ -189,7 +184,7 @@ def _stage_deinterlace(run, ses, work, seq, sides=("left",)):
 
 
 def _stage_hand_eye(run, ses, work, gt, frames_csv):
-    from .io import read_transform_yaml
+    from ..io import read_transform_yaml
     with run.stage("time alignment and hand-eye (board-poses, sync estimate/pair, calibrate hand-eye)") as st:
         eye = work / "handeye" / "T_left_board.tum"
         run.cli(st, "video", "board-poses", frames_csv, "--camera", work / "calib" / "left.yaml",
@@ -215,7 +210,7 @@ def _stage_hand_eye(run, ses, work, gt, frames_csv):
 
 
 def _stage_pivots(run, work, gt):
-    from .io import read_transform_yaml
+    from ..io import read_transform_yaml
     with run.stage("pivot calibration of the pointer and the drill (calibrate pivot)") as st:
         for tool, key in (("Pointer", "pointer_tip"), ("Drill", "drill_tip_marker")):
             out = work / "calib" / f"{tool.lower()}_tip.yaml"
@@ -234,8 +229,8 @@ def _stage_pivots(run, work, gt):
 
 
 def _stage_phantom(run, ses, work, gt):
-    from .io import read_transform_yaml
-    from .registration.phantom import load_mesh
+    from ..io import read_transform_yaml
+    from ..registration.phantom import load_mesh
     with run.stage("phantom registration (register digitize, register phantom)") as st:
         pts = work / "registration" / "phantom_points.csv"
         digitize = ("register", "digitize", work / "tracker" / "digitization" / "Pointer.tum",
@@ -305,7 +300,7 @@ def _stage_labels(run, work, session_yaml):
         st.rows.append(("training set", text.strip().splitlines()[-1] if text.strip() else str(h5), "", "", ""))
         text = run.cli(st, "dataset", "verify", h5)
         st.rows.append(("dataset verify", text.strip().splitlines()[0], "", "", ""))
-        from .session import read_session
+        from ..session import read_session
         ses_read = read_session(session_yaml)
         for cam in ("left", "right"):                 # two overlays per camera with the drill in view
             with_drill = set(np.flatnonzero(np.isfinite(ses_read.cameras[cam].poses["drill"][:, 0, 0])))
@@ -316,13 +311,13 @@ def _stage_labels(run, work, session_yaml):
 
 
 def _truth_tum(path):
-    from .io import read_tum
+    from ..io import read_tum
     tr = read_tum(path)
     return tr.times, tr.T
 
 
 def _stage_end_to_end(run, ses, work, gt, h5, session_yaml, predicted):
-    from .analysis.end_to_end import evaluate_labels
+    from ..analysis.end_to_end import evaluate_labels
     with run.stage("end-to-end accuracy of the packaged labels") as st:
         results = {}
         for cam in ("left", "right"):
@@ -353,7 +348,7 @@ def _stage_end_to_end(run, ses, work, gt, h5, session_yaml, predicted):
 
 
 def _error_figure(results, path):
-    from .report import save_figure
+    from ..report import save_figure
     import matplotlib.pyplot as plt
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
     for cam, per in results.items():
@@ -372,8 +367,8 @@ def _error_figure(results, path):
 
 def _stage_chain(run, work, gt):
     """First-order shares of the drill pose error per link (issue-3 chain analysis)."""
-    from .calibration.chain import ChainLink, analyze_chain
-    from .io import read_camera_yaml, read_transform_yaml, read_tum
+    from ..calibration.chain import ChainLink, analyze_chain
+    from ..io import read_camera_yaml, read_transform_yaml, read_tum
     with run.stage("which link limits the drill pose (analyze chain)") as st:
         noise = gt.get("tracker_noise", {})
         s_t = float(noise.get("translation_sigma_m_per_axis", 3e-5))
@@ -421,18 +416,18 @@ def _stage_chain(run, work, gt):
 
 
 
-def haptic_tracker_evaluation(out_dir, sample_dir=SAMPLE_DIR):
+def haptic_tracker_evaluation(out_dir, sample_dir=SAMPLE_DIR) -> str:
     """Evaluate affine and rigid haptic → tracker registration on the recorded sample set
-    (``datasets/haptic_tracker``; the issue-2 check, run as the demo's last stage).
+    (:data:`pipelines.samples.haptic_tracker.SAMPLE_DIR`, package data; the issue-2 check, run as the demo's last stage).
 
     Writes ``out_dir/haptic_tracker/{affine,rigid}/`` reports (fit-on-all and leave-one-group-out),
     the fitted ``T_tracker_haptic_affine.yaml`` and ``summary.md``. Returns the summary text.
     The error against ground truth is the RMS over the sample's true points of
     ‖T_fit(p) − T_true(p)‖, which no noise enters.
     """
-    from .io import atomic_write, read_point_pairs, read_transform_yaml, write_transform_yaml
-    from .registration import evaluate_groups, register_points
-    from .report import write_group_report
+    from ..io import atomic_write, read_point_pairs, read_transform_yaml, write_transform_yaml
+    from ..registration import evaluate_groups, register_points
+    from ..report import write_group_report
     out = Path(out_dir) / "haptic_tracker"
     pairs = read_point_pairs(sample_dir / "pairs.csv")
     truth = read_transform_yaml(sample_dir / "ground_truth.yaml")
@@ -535,7 +530,7 @@ def _summary(figs, limiting):
     return md, (header, rows), met_all
 
 
-def run_demo(out_dir, session_dir=None, echo=print):
+def run_demo(out_dir, session_dir=None, echo=print) -> dict:
     """Run the whole chain on the sample session and write ``out_dir/report.md`` and
     ``report.html`` (plots and overlays beside them; the intermediate files under
     ``out_dir/work``; every command's output in ``commands.log``).
@@ -551,7 +546,7 @@ def run_demo(out_dir, session_dir=None, echo=print):
     work = out / "work"
     work.mkdir(parents=True)
     run = _Runner(out, echo)
-    with run.stage("sample session (datasets/make_sample_session.py, cached)") as st:
+    with run.stage("sample session (pipelines.samples.rig_session, cached)") as st:
         gen = load_generator()
         if session_dir is None:
             session_dir = gen.ensure_sample_session()
@@ -577,7 +572,7 @@ def run_demo(out_dir, session_dir=None, echo=print):
                         "(Cashbaugh–Kitts affine): median 0.1417 mm. Full report: haptic_tracker/summary.md.")
     total = time.perf_counter() - t0
     md_summary, html_summary, met = _summary(figs, limiting)
-    from .io import atomic_write
+    from ..io import atomic_write
     report_md = atomic_write(out / "report.md", _markdown(run.stages, md_summary, ses, total))
     report_html = atomic_write(out / "report.html", _html(run.stages, html_summary, ses, total,
                                                           [ln for ln in md_summary if ln and not ln.startswith("|")]))
@@ -589,7 +584,7 @@ def run_demo(out_dir, session_dir=None, echo=print):
             "report_html": report_html, "seconds": total, "work": work}
 
 
-def main_text(result):
+def main_text(result: dict) -> str:
     """What ``ambfpp demo`` prints: the summary table and where the report is."""
     return "\n".join([result["summary"], "", f"report: {result['report_md']} (and {result['report_html'].name}); "
                       f"{result['seconds']:.0f} s"])
