@@ -9,6 +9,7 @@ import pytest
 from test_cli import run
 
 GOOD_POSE = "0 0 0 1"           # qx qy qz qw
+SPEC_HEAD = "name: t\noffset_s: 0.0\nrig: {marker: r.tum, hand_eye: X.yaml}\n"
 
 
 def tum(rows):
@@ -109,6 +110,13 @@ CASES = [
                                                       "    frames: f.csv\n"},
      ["render", "s/session.yaml", "--out", "OUT"], "session.yaml"),
     ("chain-duplicate-key", {"c.yaml": "links: []\nlinks: []\n"}, ["analyze", "chain", "c.yaml"], "c.yaml"),
+    ("session-build-max-gap-text", {"spec.yaml": SPEC_HEAD + "max_gap_s: abc\ncameras:\n  left: {camera: c.yaml, "
+                                                 "frames: f.csv}\n"},
+     ["session", "build", "spec.yaml", "--out", "OUT"], "max_gap_s"),
+    ("session-build-keypoints-list", {"spec.yaml": SPEC_HEAD + "cameras:\n  left: {camera: c.yaml, frames: f.csv}\n"
+                                                   "objects:\n  drill: {id: 1, marker: d.tum, mesh: m.ply, "
+                                                   "marker_to_object: M.yaml, keypoints: [0, 0, 0.1]}\n"},
+     ["session", "build", "spec.yaml", "--out", "OUT"], "keypoints"),
 ]
 
 
