@@ -177,9 +177,7 @@ def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=Fals
     w.writerows([(i, n, repr(t), f"{r:.6f}", int(flag)) for i, n, t, r, flag in rows])
     atomic_write(out / "interlace.csv", buf.getvalue())
     if written:
-        buf = _io.StringIO()
-        w = csv.writer(buf, lineterminator="\n")
-        w.writerow(["file", "frame_time", "source_index", "field"])
-        w.writerows([(p.relative_to(out).as_posix(), repr(t), i, f) for p, t, i, f in written])
-        atomic_write(out / "frames.csv", buf.getvalue())
+        from ..io.frames import write_frames_csv
+        write_frames_csv(out / "frames.csv", [w[0].relative_to(out) for w in written], [w[1] for w in written],
+                         extra={"source_index": [w[2] for w in written], "field": [w[3] for w in written]})
     return DeinterlaceRun(report, written, out)
