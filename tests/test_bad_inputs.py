@@ -147,6 +147,6 @@ def test_bad_input_gives_one_line_exit_2_and_no_output(tmp_path, case):
     assert "Traceback" not in p.stderr + p.stdout
     lines = [line for line in p.stderr.strip().splitlines() if line.strip()]
     assert lines and expected in lines[-1], p.stderr
-    if not lines[-1].startswith("ambfpp") or "usage:" not in p.stderr:       # our own error: exactly one line
+    if "usage:" not in p.stderr:            # our own error (not argparse's usage + error): exactly one line
         assert len(lines) == 1, p.stderr
     assert not out.exists() and not list(tmp_path.glob("out_result*"))

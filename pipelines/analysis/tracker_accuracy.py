@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import AnalysisError
-from ..sync.streams import HIDDEN_STAMP
+from ..io.tum import visible_mask
 
 
 @dataclass
@@ -154,7 +154,7 @@ def tracker_accuracy(times, T, step_mm=5.0, velocity_threshold_mm_s=0.5, min_seg
             raise AnalysisError(f"tracker_accuracy: {name} must be a positive number, got {v}")
     if not (np.isfinite(trim_s) and trim_s >= 0):
         raise AnalysisError(f"tracker_accuracy: trim_s must be >= 0, got {trim_s}")
-    vis = np.isfinite(t) & (t != HIDDEN_STAMP)
+    vis = np.isfinite(t) & visible_mask(t)
     t, p = t[vis], T[vis, :3, 3] * 1e3
     if len(t) < 3:
         raise AnalysisError(f"tracker_accuracy: {len(t)} visible samples, need many more (a stage recording)")

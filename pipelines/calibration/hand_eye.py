@@ -612,7 +612,7 @@ def _starts(H, E, motions, seed):
     return names, np.concatenate([np.array(Xs), sx]), np.concatenate([np.array(Zs), sz])
 
 
-def _noise_vector(noise):
+def _given_whitening(noise):
     """Whitening: given noise (σ_t m, σ_rot rad) or a 6×6 covariance → (6, 6) inverse square root."""
     if noise is None:
         return None
@@ -682,25 +682,26 @@ def hand_eye_ml(T_base_hand: np.ndarray, T_cam_target: np.ndarray, measured: str
     if loss not in LOSSES:
         raise CalibrationError(f"hand-eye ml: loss must be one of {', '.join(LOSSES)}, got {loss!r}")
     H, E, motions = _prepare(T_base_hand, T_cam_target, "ml")
-    W_given = _noise_vector(noise)
+    W_given = _given_whitening(noise)
     names, Xs, Zs = _starts(H, E, motions, seed)
     frames = MEASURED if measured == "auto" else (measured,)
     scores = {f: _log_scale(pose_residuals(H, E, Xs, Zs, f)) for f in frames}
     measured = min(frames, key=lambda f: np.nanmin(scores[f]))
     k = int(np.nanargmin(scores[measured]))
     X, Z, start = Xs[k], Zs[k], names[k]
-    meas = E if measured == "cam_target" else geometry.invert_transform(E)
 
-    def residuals(P):                      # P (..., 12) perturbations of the current X, Z
-        Xp, Zp = geometry.perturb(X, P[..., :6]), geometry.perturb(Z, P[..., 6:])
-        if measured == "cam_target":
-            pred = geometry.invert_transform(Xp)[..., None, :, :] @ Hinv @ Zp[..., None, :, :]
-        else:
-            pred = geometry.invert_transform(Zp)[..., None, :, :] @ H @ Xp[..., None, :, :]
-        return _delta(meas, pred)
+    def residuals(P):                      # P (..., 12): perturbations [δX, δZ] of the current X, Z
+        return pose_residuals(H, E, geometry.perturb(X, P[..., :6]), geometry.perturb(Z, P[..., 6:]), measured)
 
-    Hinv = geometry.invert_transform(H)
-    steps = 1e-6 * np.concatenate([np.eye(12), -np.eye(12)])
+    def whitened(P, Wm, w):                # (..., 6n): W rᵢ √wᵢ stacked
+        return ((residuals(P) @ Wm.T) * np.sqrt(w)[:, None]).reshape(P.shape[:-1] + (-1,))
+
+    def jacobian(P, Wm, w):                # (6n, 12), central differences
+        rr = whitened(P + steps, Wm, w)
+        return ((rr[:12] - rr[12:]) / (2 * step)).T
+
+    step = 1e-6
+    steps = step * np.concatenate([np.eye(12), -np.eye(12)])
     r = residuals(np.zeros(12))
     Wm = W_given if W_given is not None else _whitening(*_robust_sigmas(r))
     w = _weights(np.linalg.norm(r @ Wm.T, axis=1), loss)
@@ -708,20 +709,11 @@ def hand_eye_ml(T_base_hand: np.ndarray, T_cam_target: np.ndarray, measured: str
     for rounds in range(1, max_rounds + 1):
         if W_given is None:
             Wm = _whitening(*_robust_sigmas(r))
-        sw = np.sqrt(w)[:, None]
-
-        def f(p):
-            return ((residuals(p) @ Wm.T) * sw).ravel()
-
-        def jac(p):
-            rr = (residuals(p + steps) @ Wm.T) * sw
-            return ((rr[:12] - rr[12:]) / 2e-6).reshape(12, -1).T
-
-        sol = least_squares(f, np.zeros(12), jac=jac, method="lm", xtol=1e-12, ftol=1e-12)
+        sol = least_squares(whitened, np.zeros(12), jac=jacobian, args=(Wm, w), method="lm", xtol=1e-12,
+                            ftol=1e-12)
         X, Z = geometry.perturb(X, sol.x[:6]), geometry.perturb(Z, sol.x[6:])
         r = residuals(np.zeros(12))
-        d = np.linalg.norm(r @ Wm.T, axis=1)
-        w_new = _weights(d, loss)
+        w_new = _weights(np.linalg.norm(r @ Wm.T, axis=1), loss)
         settled = np.abs(sol.x).max() < 1e-9 and np.abs(w_new - w).max() < 1e-4
         w = w_new
         if settled and (W_given is not None or rounds > 1):
@@ -731,8 +723,7 @@ def hand_eye_ml(T_base_hand: np.ndarray, T_cam_target: np.ndarray, measured: str
         Wm = _whitening(s_t, s_r)
     else:
         s_t = s_r = None
-    rr = (residuals(steps) @ Wm.T) * np.sqrt(w)[:, None]
-    J = ((rr[:12] - rr[12:]) / 2e-6).reshape(12, -1).T
+    J = jacobian(np.zeros(12), Wm, w)
     JtJ = J.T @ J
     if not np.all(np.isfinite(JtJ)) or np.linalg.cond(JtJ) > 1e14:
         raise CalibrationError(f"hand-eye ml: the poses do not determine X and Z (condition of JᵀJ "

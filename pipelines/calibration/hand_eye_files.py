@@ -52,6 +52,8 @@ def solve_hand_eye(T_base_hand: np.ndarray, T_cam_target: np.ndarray, method: st
     if method not in table:
         raise CalibrationError(f"hand-eye ({model}): method must be one of {', '.join(table)}, got {method!r}")
     res = table[method](T_base_hand, T_cam_target)
+    if method == "ml":                     # it chose (or was given) its frame itself
+        return res
     frame = he.better_frame(T_base_hand, T_cam_target, res.X, res.Z) if measured == "auto" else measured
     return he.with_measured(res, T_base_hand, T_cam_target, frame)
 

@@ -13,7 +13,7 @@ import numpy as np
 
 from .. import geometry
 from ..errors import CameraError
-from ..io.tum import HIDDEN_STAMP
+from ..io.tum import visible_mask
 
 #: fewest corners a pose is computed from
 MIN_CORNERS = 6
@@ -70,7 +70,7 @@ def board_poses(views, times, board, camera, progress=True):
         if not np.isfinite(t):
             skipped.append((det.name, f"frame time {t!r} is not a finite number"))
             continue
-        if t == HIDDEN_STAMP:
+        if not visible_mask(t):
             skipped.append((det.name, "frame time 0 s: a TUM pose stamped 0 means 'not visible' (stamp-0 rule)"))
             continue
         try:
