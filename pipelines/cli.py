@@ -147,21 +147,19 @@ def _calibrate_stereo(args):
 
 
 def _analyze_chain(args):
-    from .calibration.chain import analyze_chain, load_chain, write_chain_report
-    chain = load_chain(args.chain)
-    a = analyze_chain(chain.links, target=args.target if args.target else chain.target_m,
-                      n_samples=args.samples, seed=args.seed)
-    print(a.to_markdown())
-    if args.out:
-        for p in write_chain_report(a, args.out).values():
-            print(f"wrote {p}")
+    from .calibration.chain_files import analyze_chain_file, chain_markdown
+    a, paths = analyze_chain_file(args.chain, target=args.target or None, n_samples=args.samples, seed=args.seed,
+                                  out_dir=args.out)
+    print(chain_markdown(a))
+    for p in paths.values():
+        print(f"wrote {p}")
 
 
 def _video_deinterlace(args):
     import numpy as np
     from .video.deinterlace import deinterlace_video
     run = deinterlace_video(args.source, args.out, keep=args.keep, split=args.split_fields, detect_only=args.detect_only,
-                            topic=args.topic, fps=args.fps, top_first=not args.bottom_first, threshold=args.threshold,
+                            topic=args.topic, fps=args.fps, start=args.start_time, top_first=not args.bottom_first, threshold=args.threshold,
                             warn=lambda m: print(m, file=sys.stderr))
     r = run.report
     verdict = "interlaced" if r.overall else "progressive"
@@ -210,7 +208,8 @@ def _analyze_reprojection(args):
 
 def _video_board_poses(args):
     from .camera.pnp import board_poses_files
-    poses = board_poses_files(args.source, args.camera, args.board, args.output, fps=args.fps)
+    poses = board_poses_files(args.source, args.camera, args.board, args.output, fps=args.fps,
+                              start=args.start_time)
     print(poses.summary())
     print(f"wrote {args.output}")
 
@@ -449,6 +448,9 @@ def build_parser():
     de.add_argument("source", help="image folder, video file, or .bag (with --topic)")
     de.add_argument("--topic", help="image topic when SOURCE is a bag")
     de.add_argument("--fps", type=_positive, help="frame rate (default: the video's, else 30)")
+    de.add_argument("--start-time", type=_positive, metavar="S",
+                    help="time of the first frame of a folder or video file, s (default one frame period, "
+                         "time = start + index / fps; never 0, which a TUM stamp means as 'not visible')")
     de.add_argument("--keep", choices=["top", "bottom"], default="top", help="field to keep (default top: even lines)")
     de.add_argument("--split-fields", action="store_true", help="write both fields as frames at their own times")
     de.add_argument("--bottom-first", action="store_true", help="the bottom field is exposed first")
@@ -461,7 +463,10 @@ def build_parser():
     bp.add_argument("source", help="frames CSV (file,frame_time) or a folder of images")
     bp.add_argument("--camera", required=True, help="camera YAML")
     bp.add_argument("--board", required=True, help="board YAML")
-    bp.add_argument("--fps", type=_positive, default=30.0, help="frame rate for a folder (time = index / fps)")
+    bp.add_argument("--fps", type=_positive, default=30.0, help="frame rate for a folder (time = start + index / fps)")
+    bp.add_argument("--start-time", type=_positive, metavar="S",
+                    help="time of the first image of a folder, s (default one frame period; never 0, which a TUM "
+                         "stamp means as 'not visible')")
     bp.add_argument("-o", "--output", required=True, help="TUM of T_cam_board at the frame times")
     bp.set_defaults(func=_video_board_poses)
 

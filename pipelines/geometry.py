@@ -26,6 +26,9 @@ from .errors import GeometryError
 ROTATION_TOL = 1e-4
 #: max | ‖q‖ − 1 | accepted (and normalised) by check_quaternion
 QUATERNION_TOL = 1e-3
+#: largest |coordinate| (metres) the toolkit accepts anywhere, from a file or an array: a tracker,
+#: a robot or an operating room is never 10 km across, so a larger value is a unit slip or garbage
+MAX_ABS_COORDINATE_M = 1e4
 
 
 def _array(x, shape_tail, name):
@@ -88,11 +91,40 @@ def check_transform(T, tol=ROTATION_TOL, name="transform"):
     block that fails :func:`check_rotation`.
     """
     T = _array(T, (4, 4), name)
-    if np.abs(T[..., 3, :] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+    if T.size and np.abs(T[..., 3, :] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
         raise GeometryError(f"{name}: last row must be [0, 0, 0, 1], got {T[..., 3, :].reshape(-1, 4)[0]}")
     out = T.copy()
     out[..., :3, :3] = check_rotation(T[..., :3, :3], tol, name + " rotation")
     return out
+
+
+#: tolerance of check_covariance for symmetry and the smallest eigenvalue, relative to the largest entry
+COVARIANCE_TOL = 1e-9
+
+
+def check_covariance(C, size=6, tol=COVARIANCE_TOL, name="covariance"):
+    """Validate a covariance matrix (size × size) and return it symmetrised.
+
+    Raises GeometryError on a wrong shape, NaN or infinity, an asymmetry or a negative
+    eigenvalue beyond ``tol`` times its largest |entry| (not positive semi-definite).
+    """
+    try:
+        C = np.asarray(C, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise GeometryError(f"{name}: expected a numeric {size}×{size} array") from None
+    if C.shape != (size, size):
+        raise GeometryError(f"{name}: expected shape ({size}, {size}), got {C.shape}")
+    if not np.all(np.isfinite(C)):
+        raise GeometryError(f"{name}: contains NaN or infinity")
+    scale = max(np.abs(C).max(), 1e-300)
+    asym = np.abs(C - C.T).max()
+    if asym > tol * scale:
+        raise GeometryError(f"{name}: not symmetric (max |C − Cᵀ| = {asym:.3g})")
+    C = 0.5 * (C + C.T)
+    w = np.linalg.eigvalsh(C)[0]
+    if w < -tol * scale:
+        raise GeometryError(f"{name}: not positive semi-definite (eigenvalue {w:.3g})")
+    return C
 
 
 def make_transform(R=None, t=None):

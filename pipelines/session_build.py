@@ -55,7 +55,8 @@ from pathlib import Path
 import numpy as np
 
 from . import geometry
-from .io import UNIT_SCALE, read_camera_yaml, read_transform_yaml, write_session_yaml, write_tum
+from .errors import SyncError
+from .io import UNIT_SCALE, read_camera_yaml, read_transform_yaml, visible_mask, write_session_yaml, write_tum
 from .io.base import MAX_ABS_COORDINATE_M
 from .io.spec import (Array, Bool, Choice, Integer, Key, MapOf, Mapping, Name, Number, SpecError, String, load_yaml,
                       resolve_file, spec_error)
@@ -119,12 +120,19 @@ def mean_pose(T):
     return T_mean, float(dt.max()), float(dr.max())
 
 
-def _poses_at(track_path, frame_times, offset_s, max_gap_s):
-    """(ok (F,) bool, T (F, 4, 4) NaN where not ok) of a tracker TUM at frame times + offset."""
+def _poses_at(track_path, frame_times, offset_s, max_gap_s, frames_path):
+    """(ok (F,) bool, T (F, 4, 4) NaN where not ok) of a tracker TUM at frame times + offset.
+    Raises SyncError naming the TUM when it pairs with no frame at all."""
     from .sync import pair_frames
     from .sync.streams import read_tracker_tum
     tr = read_tracker_tum(track_path)
-    paired = pair_frames(frame_times, tr.times, tr.T, offset_s, max_gap_s=max_gap_s)
+    paired = pair_frames(frame_times, tr.times, tr.T, offset_s, max_gap_s=max_gap_s, name=str(track_path))
+    if not paired.ok.any():
+        vis = tr.times[tr.visible]
+        raise SyncError(f"{track_path}: never pairs with a frame of {frames_path} (marker visible "
+                        f"{vis[0]:.3f}…{vis[-1]:.3f} s; frame times + offset_s {frame_times[0] + offset_s:.3f}…"
+                        f"{frame_times[-1] + offset_s:.3f} s; {paired.summary()}): check offset_s and that both "
+                        "share a clock")
     out = np.full((len(frame_times), 4, 4), np.nan)
     out[paired.ok] = paired.T
     return paired.ok, out
@@ -177,6 +185,9 @@ def build_session(spec_path, out_dir):
     if rig["static"]:
         tr = read_tracker_tum(rig_track)
         vis = tr.visible
+        if not vis.any():
+            raise SyncError(f"{rig_track}: the rig marker is never visible (all {len(vis)} samples are stamped 0 = "
+                            "hidden); rig.static needs at least one pose")
         T_rig_static, dt, dr = mean_pose(tr.T[vis])
         static_spread = (dt, dr)
         if dt > 1e-3 or dr > np.radians(0.5):
@@ -199,7 +210,7 @@ def build_session(spec_path, out_dir):
         if od["keypoints"]:
             entry["keypoints"] = od["keypoints"]
         session["objects"][name] = entry
-    counts, n_frames = {}, {}
+    counts, n_frames, tracks = {}, {}, []
     for cam, cd in cams.items():
         where = f"cameras.{cam}"
         cam_yaml = file(f"{where}.camera")
@@ -212,22 +223,27 @@ def build_session(spec_path, out_dir):
         if T_rig_static is not None:
             ok_rig, T_rig = np.ones(len(times), bool), np.broadcast_to(T_rig_static, (len(times), 4, 4))
         else:
-            ok_rig, T_rig = _poses_at(rig_track, times, offset, max_gap)
+            ok_rig, T_rig = _poses_at(rig_track, times, offset, max_gap, frames_csv)
         T_cam_tracker = np.full((len(times), 4, 4), np.nan)
         T_cam_tracker[ok_rig] = geometry.invert_transform(T_rig[ok_rig] @ X @ T_rig_cam)
         session["cameras"][cam] = {"camera": str(cam_yaml), "frames": str(frames_csv), "rectified": cd["rectified"]}
-        session["poses"][cam] = {}
         for name, (track, M) in obj_links.items():
             if track is None:
                 ok, T_obj = ok_rig, np.broadcast_to(M, (len(times), 4, 4))
             else:
-                ok_o, T_marker = _poses_at(track, times, offset, max_gap)
+                ok_o, T_marker = _poses_at(track, times, offset, max_gap, frames_csv)
                 ok = ok_rig & ok_o
                 T_obj = T_marker @ M
-            T = T_cam_tracker[ok] @ T_obj[ok]
-            path = write_tum(out / "poses" / f"{cam}_{name}.tum", times[ok], T,
-                             comment=f"T_{cam}_{name} at the frame times of {frames_csv.name} (ambfpp session build)")
-            session["poses"][cam][name] = str(path.resolve())
+            if not visible_mask(times[ok]).all():
+                raise SyncError(f"{frames_csv}: a frame at time 0 s would be written as a TUM pose stamped 0, which "
+                                "means 'not visible'; give the frames times other than 0 (e.g. video deinterlace "
+                                "--start-time)")
+            tracks.append((cam, name, times[ok], T_cam_tracker[ok] @ T_obj[ok], frames_csv.name))
             counts[(cam, name)] = int(ok.sum())
+    # everything is read and computed: only now is anything written
+    for cam, name, t, T, frames_name in tracks:
+        path = write_tum(out / "poses" / f"{cam}_{name}.tum", t, T,
+                         comment=f"T_{cam}_{name} at the frame times of {frames_name} (ambfpp session build)")
+        session["poses"].setdefault(cam, {})[name] = str(path.resolve())
     path = write_session_yaml(out / "session.yaml", session)
     return BuiltSession(path, counts, n_frames, static_spread, notes)

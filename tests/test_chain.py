@@ -6,10 +6,11 @@ import yaml
 from hypothesis import given, strategies as st
 
 from pipelines import geometry as g
-from pipelines.calibration.chain import ChainLink, analyze_chain, chain_jacobians, load_chain, write_chain_report
+from pipelines.calibration.chain import ChainLink, analyze_chain, chain_jacobians
+from pipelines.calibration.chain_files import chain_markdown, load_chain, write_chain_report
 from pipelines.calibration.pivot import pivot_calibration
 from pipelines.errors import CalibrationError, FileFormatError
-from pipelines.io import TransformRecord, read_transform_yaml, write_transform_yaml
+from pipelines.io import ChainFile, TransformRecord, read_chain_yaml, read_transform_yaml, write_chain_yaml, write_transform_yaml
 
 from conftest import random_transform
 
@@ -137,7 +138,7 @@ def test_bad_links_are_rejected(rng):
         analyze_chain([])
     with pytest.raises(CalibrationError, match="not positive semi-definite"):
         ChainLink(np.eye(4), -np.eye(6), name="neg")
-    with pytest.raises(CalibrationError, match="covariance must be 6×6"):
+    with pytest.raises(CalibrationError, match=r"covariance: expected shape \(6, 6\)"):
         ChainLink(np.eye(4), np.eye(3), name="small")
     with pytest.raises(CalibrationError, match="sigmas must be finite and >= 0"):
         ChainLink.from_sigmas(np.eye(4), [-1, 0, 0], 0.0)
@@ -197,21 +198,21 @@ def test_load_chain(tmp_path, rng):
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d.pop("units"), "missing key 'units'"),
     (lambda d: d.update(units="inch"), "units: expected one of"),
-    (lambda d: d.update(target="x"), "unknown key(s) target"),
+    (lambda d: d.update(target="x"), "target: unknown key"),
     (lambda d: d.update(links=[]), "links: expected a non-empty list"),
-    (lambda d: d["links"][2].pop("sigma_rotation_deg"), "links[2].sigma_translation_mm given without sigma_rotation"),
-    (lambda d: d["links"][2].update(sigma_translation=[1, 1, 1]), "links[2]: unknown key(s) sigma_translation"),
+    (lambda d: d["links"][2].pop("sigma_rotation_deg"), "links[2].sigma_translation_mm: given without sigma_rotation"),
+    (lambda d: d["links"][2].update(sigma_translation=[1, 1, 1]), "links[2].sigma_translation: unknown key"),
     (lambda d: d["links"][2].update(sigma_rotation_deg=[1, 1]), "links[2].sigma_rotation_deg: expected shape (3,)"),
     (lambda d: d["links"][2].update(sigma_rotation_deg=[1, -1, 1]), "links[2].sigma_rotation_deg: sigmas must be >= 0"),
     (lambda d: [d["links"][2].pop(k) for k in ("sigma_translation_mm", "sigma_rotation_deg")],
      "links[2]: an inline matrix needs sigma"),
     (lambda d: d["links"][2].update(matrix=[[1, 0, 0], [0, 1, 0]]), "links[2].matrix: expected shape (4, 4)"),
     (lambda d: d["links"][2].update(matrix=[[1, 1, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
-     "links[2].matrix rotation: not orthonormal"),
+     "links[2].matrix: not a rigid transform: rotation: not orthonormal"),
     (lambda d: d["links"][0].update(inverse="yes"), "links[0].inverse: expected true or false"),
     (lambda d: d["links"][0].update(matrix=np.eye(4).tolist()), "links[0]: give exactly one of 'file' and 'matrix'"),
     (lambda d: d["links"][0].update(file="tf/missing.yaml"), "links[0].file: "),
-    (lambda d: d["links"][1].pop("sigma_translation_m"), "links[1].sigma_rotation_rad given without"),
+    (lambda d: d["links"][1].pop("sigma_translation_m"), "links[1].sigma_rotation_rad: given without"),
     (lambda d: [d["links"][1].pop(k) for k in ("sigma_translation_m", "sigma_rotation_rad")],
      "bare.yaml has no covariance"),
     (lambda d: d["links"][1].update(file="tf/broken.yaml"), "links[1].file: "),
@@ -228,7 +229,7 @@ def test_load_chain_errors_name_the_file_and_the_key(tmp_path, rng, edit, messag
     text = str(e.value)
     assert text.startswith(str(tmp_path / "chain.yaml")) and message in text
     if "file: " in message:
-        assert ("missing.yaml does not exist" in text) or ("broken.yaml:3: matrix: expected shape (4, 4)" in text)
+        assert ("no such file 'tf/missing.yaml'" in text) or ("broken.yaml:3: matrix: expected shape (4, 4)" in text)
 
 
 def test_load_chain_rejects_bad_yaml(tmp_path):
@@ -239,6 +240,38 @@ def test_load_chain_rejects_bad_yaml(tmp_path):
         load_chain(tmp_path / "c2.yaml")
 
 
+def test_chain_yaml_round_trip(tmp_path, rng):
+    """write_chain_yaml writes every link inline; reading it back gives the same chain."""
+    write_chain_files(tmp_path, rng)
+    first = read_chain_yaml(tmp_path / "chain.yaml")
+    write_chain_yaml(tmp_path / "again.yaml", ChainFile(links=first.links, target_m=first.target_m,
+                                                         description="round trip"))
+    again = read_chain_yaml(tmp_path / "again.yaml")
+    assert again.description == "round trip" and np.allclose(again.target_m, first.target_m, rtol=0, atol=1e-15)
+    for a, b in zip(first.links, again.links):
+        assert (a.name, a.inverse, a.parent, a.child) == (b.name, b.inverse, b.parent, b.child)
+        assert b.source == "inline"
+        assert np.allclose(a.matrix, b.matrix, rtol=0, atol=1e-15)
+        assert np.allclose(a.covariance, b.covariance, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("cov, message", [
+    (-np.eye(6), "not positive semi-definite"),
+    (np.triu(np.ones((6, 6))), "not symmetric"),
+    (np.eye(5), "expected shape (6, 6)"),
+])
+def test_inline_covariance_is_checked(tmp_path, cov, message):
+    doc = {"units": "m", "links": [{"matrix": np.eye(4).tolist(), "covariance": cov.tolist()}]}
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(FileFormatError) as e:
+        read_chain_yaml(tmp_path / "c.yaml")
+    assert str(e.value).startswith(str(tmp_path / "c.yaml") + ":") and message in str(e.value)
+    doc["links"][0].update(covariance=np.eye(6).tolist(), sigma_translation_m=0.0, sigma_rotation_rad=0.0)
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(FileFormatError, match="give sigma keys or covariance, not both"):
+        read_chain_yaml(tmp_path / "c.yaml")
+
+
 # --------------------------------------------------------------------------- report
 def test_write_chain_report(tmp_path, rng):
     write_chain_files(tmp_path, rng)
@@ -246,7 +279,7 @@ def test_write_chain_report(tmp_path, rng):
     a = analyze_chain(chain.links, target=chain.target_m, n_samples=5000)
     paths = write_chain_report(a, tmp_path / "out")
     md = paths["markdown"].read_text()
-    assert md == a.to_markdown()
+    assert md == chain_markdown(a)
     for c in a.contributions:
         assert f"| {c.name} |" in md and f"{c.share_translation:.4f}" in md
     assert "Monte-Carlo check (5000 samples, seed 0)" in md and "`tracker` → `drill`" in md

@@ -100,7 +100,9 @@ def test_folder_video_and_cli(interlaced, tmp_path, capsys):
     assert run.report.overall and len(run.written) == 2 * len(interlaced.frames)
     assert any("f999.png" in w for w in warnings)
     rows = list(csv.DictReader(open(tmp_path / "out" / "frames.csv")))
-    assert [r["field"] for r in rows[:2]] == ["top", "bottom"] and np.isclose(float(rows[1]["frame_time"]), 1 / 60)
+    assert [r["field"] for r in rows[:2]] == ["top", "bottom"]
+    # a folder has no clock: the first frame is at one frame period (never 0, the TUM "hidden" stamp)
+    assert [float(r["frame_time"]) for r in rows[:3]] == pytest.approx([1 / 30, 1 / 30 + 1 / 60, 2 / 30], abs=1e-12)
     first = cv2.imread(str(tmp_path / "out" / rows[0]["file"]), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(first, deinterlace(interlaced.frames[0], "top"))
     # a video file OpenCV can read (lossless FFV1 is not always there: MJPG is)
@@ -109,11 +111,13 @@ def test_folder_video_and_cli(interlaced, tmp_path, capsys):
     for f in interlaced.frames:
         w.write(f)
     w.release()
-    assert main(["video", "deinterlace", str(vid), "--detect-only", "--out", str(tmp_path / "v")]) == 0
+    assert main(["video", "deinterlace", str(vid), "--detect-only", "--start-time", "2", "--out",
+                 str(tmp_path / "v")]) == 0
     out = capsys.readouterr().out
     assert "interlaced" in out and f"{len(interlaced.frames)} frames" in out
     rows = list(csv.DictReader(open(tmp_path / "v" / "interlace.csv")))
     assert len(rows) == len(interlaced.frames) and all(r["interlaced"] == "1" for r in rows)
+    assert [float(r["time"]) for r in rows] == pytest.approx(2 + np.arange(len(rows)) / 30, abs=1e-9)
     assert main(["video", "deinterlace", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2
 
 

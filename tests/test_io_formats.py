@@ -61,7 +61,7 @@ def test_tum_stamps_must_increase(tmp_path, stamps, line, message):
 
 
 @pytest.mark.parametrize("line, message", [
-    ("1.5 1e7 0 0 0 0 0 1", "beyond 1e+06 m"),
+    ("1.5 1e7 0 0 0 0 0 1", "beyond 10000 m"),
     ("1.5 0 -2e300 0 0 0 0 1", "beyond"),
     ("1.5 0 0 inf 0 0 0 1", "expected a finite number"),
     ("nan " + POSE, "t: expected a finite number"),
@@ -203,7 +203,7 @@ def test_plain_names(name, ok):
 def test_points_refuse_absurd_and_round_trip(tmp_path, rng):
     p = tmp_path / "p.csv"
     p.write_text("# units: mm\nx,y,z\n1,2,3\n4,5,2e9\n")
-    raises_at(lambda: io.read_points(p), p, 4, "beyond 1e+06 m")
+    raises_at(lambda: io.read_points(p), p, 4, "beyond 10000 m")
     P = rng.normal(size=(6, 3))
     io.write_points(p, P, comment="digitised")
     assert np.array_equal(io.read_points(p), P)
@@ -346,7 +346,7 @@ def test_mesh_reader_refuses_directories_and_absurd_coordinates(tmp_path):
     ply = ("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
            "element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n{} 0 0\n0 1 0\n3 0 1 2\n")
     (tmp_path / "far.ply").write_text(ply.format("2e9"))
-    raises_at(lambda: load_mesh(tmp_path / "far.ply", units="mm"), tmp_path / "far.ply", None, "beyond 1e+06 m")
+    raises_at(lambda: load_mesh(tmp_path / "far.ply", units="mm"), tmp_path / "far.ply", None, "beyond 10000 m")
     (tmp_path / "ok.ply").write_text(ply.format("1"))
     mesh = load_mesh(tmp_path / "ok.ply", units="mm")
     assert np.allclose(np.asarray(mesh.vertices).max(axis=0), [1e-3, 1e-3, 0])

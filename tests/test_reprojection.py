@@ -138,11 +138,14 @@ def test_board_poses_by_pnp(tmp_path, capsys):
                  str(tmp_path / "board.yaml"), "--fps", "10", "-o", str(tmp_path / "video.tum")]) == 0
     out, err = capsys.readouterr()
     assert "warning: 05.png: board not found" in err
-    # frame 0 of a folder is at t = 0 s, which a TUM file means as "not visible": skipped, said
-    assert "4 of 6 frames" in out and "skipped 05.png" in out and "skipped 00.png: frame time 0 s" in out
+    # a folder's first image is at one frame period, never at 0 s (the TUM "not visible" stamp): none lost
+    assert "5 of 6 frames" in out and "skipped 05.png" in out and "00.png" not in out
     traj = read_tum(tmp_path / "video.tum")
-    assert np.allclose(traj.times, np.arange(1, 5) / 10)
-    dt, dr = g.pose_error(traj.T, T_cb[1:])
+    assert np.allclose(traj.times, np.arange(1, 6) / 10)
+    dt, dr = g.pose_error(traj.T, T_cb)
     assert dt.max() < 2e-4 and np.rad2deg(dr).max() < 0.1
+    assert main(["video", "board-poses", str(tmp_path / "f"), "--camera", str(tmp_path / "camera.yaml"), "--board",
+                 str(tmp_path / "board.yaml"), "--fps", "10", "--start-time", "100", "-o", str(tmp_path / "v2.tum")]) == 0
+    assert np.allclose(read_tum(tmp_path / "v2.tum").times, 100 + np.arange(5) / 10)
     with pytest.raises(Exception, match="at least 6 corners"):
         board_pose(np.zeros((4, 2)), np.zeros((4, 3)), CAMERA)

@@ -211,3 +211,22 @@ def test_digitize_windows_give_landmark_pairs_and_spans(tmp_path):
     (tmp_path / "bad.csv").write_text("name,t_start,t_end\nz,50,51\n")
     with pytest.raises(RegistrationError, match="window.*of z"):
         digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "x.csv", windows=tmp_path / "bad.csv")
+
+
+@pytest.mark.parametrize("fault, expected", [
+    ("late", "never pairs"),            # the drill's recording starts after the video ends
+    ("hidden", "20 hidden stamp-0 lines"),  # the drill is hidden in every line (stamp 0)
+])
+def test_session_build_marker_that_never_pairs_is_one_line(rig, fault, expected):
+    from test_cli import run
+    drill = rig["path"] / "Drill.tum"
+    if fault == "late":
+        write_tum(drill, rig["t_tr"] + 500.0, rig["T_drill"])
+    else:
+        drill.write_text("0 0 0 0 0 0 0 0\n" * 20)
+    out = rig["path"] / "s4"
+    p = run("session", "build", str(rig["path"] / "spec.yaml"), "--out", str(out), ok=False)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert str(drill) in lines[0] and expected in lines[0], lines[0]
+    assert not out.exists() and not list(rig["path"].glob("s4*"))

@@ -24,65 +24,20 @@ Monte-Carlo check: each link is perturbed by a sample of N(0, Σ_k) (``geometry.
 inverted where flagged and composed; the empirical covariances of the target point and of
 δ_C = pose_delta(C', C) are compared with the first-order ones (trace ratios).
 
-Chain YAML (read by :func:`load_chain`)::
-
-    units: mm                      # required, m or mm: unit of inline `matrix` translations
-    description: drill tip in the camera frame      # optional, free text
-    target_point_mm: [0, 0, 0]     # optional, in the LAST frame (or target_point_m); default origin
-    links:                         # required, composed left to right
-      - file: camera_tracker.yaml  # a transform YAML (pipelines.io); relative to this file's folder
-        inverse: true              # optional, default false: use the inverse of the stored transform
-        name: tracker_in_camera    # optional, default: the file's stem
-        # its uncertainty is the file's 6×6 `covariance`, unless sigma_* keys are given here
-      - name: hand_eye
-        matrix: [[1, 0, 0, 10], [0, 1, 0, 0], [0, 0, 1, 120], [0, 0, 0, 1]]  # T_parent_child, `units`
-        parent: drill_marker       # optional frame names (used for consistency warnings)
-        child: drill
-        sigma_translation_mm: [0.5, 0.5, 0.5]   # per-axis σ, parent frame (or sigma_translation_m);
-        sigma_rotation_deg: [0.1, 0.1, 0.1]     # (or sigma_rotation_rad); a single number = all axes
-
-Sigma keys give a diagonal covariance diag(σ_t², σ_φ²) for the stored transform and replace a
-file's covariance; both the translation and the rotation sigma must be given (zeros for an exact
-part). An inline ``matrix`` needs sigma keys; a file without ``covariance`` needs them too.
-Unknown keys are errors (a misspelt sigma would otherwise be silently ignored).
+The chain YAML format is :mod:`pipelines.io.chain_yaml`; the ``analyze chain`` workflow (files in,
+report out) is :mod:`pipelines.calibration.chain_files`.
 """
 
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from .. import geometry
-from ..errors import CalibrationError, FileFormatError, GeometryError
-from ..io import (UNIT_SCALE, TransformRecord, atomic_write, read_transform_yaml, read_yaml_mapping,
-                  write_transform_yaml)
-from ..report import figure_png
-
-#: tolerance for a covariance's symmetry and smallest eigenvalue, relative to its largest entry
-COV_TOL = 1e-9
+from ..errors import CalibrationError, GeometryError
+from ..io import TransformRecord
 
 
 # --------------------------------------------------------------------------- links
-def _check_covariance(cov, name):
-    try:
-        C = np.asarray(cov, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError(f"link {name!r}: covariance must be a numeric 6×6 array") from None
-    if C.shape != (6, 6):
-        raise CalibrationError(f"link {name!r}: covariance must be 6×6, got shape {C.shape}")
-    if not np.all(np.isfinite(C)):
-        raise CalibrationError(f"link {name!r}: covariance contains NaN or infinity")
-    scale = max(np.abs(C).max(), 1e-300)
-    if np.abs(C - C.T).max() > COV_TOL * scale:
-        raise CalibrationError(f"link {name!r}: covariance is not symmetric (max |C − Cᵀ| = {np.abs(C - C.T).max():.3g})")
-    C = 0.5 * (C + C.T)
-    w = np.linalg.eigvalsh(C)
-    if w[0] < -COV_TOL * scale:
-        raise CalibrationError(f"link {name!r}: covariance is not positive semi-definite (eigenvalue {w[0]:.3g})")
-    return C
-
-
 @dataclass
 class ChainLink:
     """One link: the stored transform ``matrix`` = T_parent_child (4×4, m), its ``covariance`` (6×6,
@@ -101,9 +56,9 @@ class ChainLink:
     def __post_init__(self):
         try:
             self.matrix = geometry.check_transform(self.matrix, name=f"link {self.name!r} matrix")
+            self.covariance = geometry.check_covariance(self.covariance, name=f"link {self.name!r}: covariance")
         except GeometryError as e:
             raise CalibrationError(str(e)) from None
-        self.covariance = _check_covariance(self.covariance, self.name)
         self.inverse = bool(self.inverse)
 
     @classmethod
@@ -148,7 +103,7 @@ class ChainLink:
 
 @dataclass
 class Chain:
-    """A chain read by :func:`load_chain`: ``links``, ``target_m`` (3,) in the last frame, the
+    """A chain of :class:`ChainLink` (e.g. read by :func:`pipelines.calibration.chain_files.load_chain`): ``links``, ``target_m`` (3,) in the last frame, the
     file's ``path`` and ``description``."""
 
     links: list
@@ -327,10 +282,6 @@ class ChainAnalysis:
     def last_frame(self):
         return self.links[-1].frames[1] or "last"
 
-    def to_markdown(self):
-        """The Markdown report (per-link table, totals, Monte-Carlo check, warnings) as text."""
-        return _markdown(self)
-
     def to_record(self):
         """The composed transform T_first_last with its first-order covariance, as a record."""
         residuals = {"target_std_rss_m": float(np.sqrt(np.trace(self.target_covariance))),
@@ -396,246 +347,3 @@ def analyze_chain(links, target=None, n_samples=5000, seed=0):
     return ChainAnalysis(links=links, matrix=C, covariance=cov, jacobians=J, target_m=target,
                          target_first_m=geometry.transform_points(C, target), target_covariance=target_cov,
                          contributions=contributions, monte_carlo=mc, frame_warnings=_frame_warnings(links))
-
-
-# --------------------------------------------------------------------------- chain YAML
-TOP_KEYS = {"units", "description", "target_point_m", "target_point_mm", "links"}
-LINK_KEYS = {"name", "file", "matrix", "parent", "child", "inverse", "sigma_translation_m", "sigma_translation_mm",
-             "sigma_rotation_rad", "sigma_rotation_deg"}
-LENGTH_SCALE = {"_m": 1.0, "_mm": 1e-3}
-ANGLE_SCALE = {"_rad": 1.0, "_deg": np.pi / 180.0}
-
-
-def _numbers(path, key, value, shape, allow_scalar=False):
-    what = "×".join(map(str, shape))
-    try:
-        a = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise FileFormatError(path, None, f"{key}: expected {what} numbers, got {value!r}") from None
-    if allow_scalar and a.ndim == 0:
-        a = np.full(shape, float(a))
-    if a.shape != shape:
-        raise FileFormatError(path, None, f"{key}: expected shape {shape}, got {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise FileFormatError(path, None, f"{key}: contains NaN or infinity")
-    return a
-
-
-def _one_of(path, doc, where, stem, scales):
-    """The value of the single key stem+suffix present in doc (converted with its scale), or None."""
-    found = [stem + s for s in scales if stem + s in doc]
-    if len(found) > 1:
-        raise FileFormatError(path, None, f"{where}: give one of {', '.join(found)}, not both")
-    return (found[0], scales[found[0][len(stem):]]) if found else (None, None)
-
-
-def _sigmas(path, doc, where):
-    kt, st = _one_of(path, doc, where, "sigma_translation", LENGTH_SCALE)
-    kr, sr = _one_of(path, doc, where, "sigma_rotation", ANGLE_SCALE)
-    if kt is None and kr is None:
-        return None
-    if kt is None or kr is None:
-        given, missing = (kt, "sigma_rotation_rad|deg") if kt else (kr, "sigma_translation_m|mm")
-        raise FileFormatError(path, None, f"{where}.{given} given without {missing} "
-                                          "(give both; zeros for an exact part)")
-    t = _numbers(path, f"{where}.{kt}", doc[kt], (3,), allow_scalar=True) * st
-    r = _numbers(path, f"{where}.{kr}", doc[kr], (3,), allow_scalar=True) * sr
-    for k, v in ((kt, t), (kr, r)):
-        if np.any(v < 0):
-            raise FileFormatError(path, None, f"{where}.{k}: sigmas must be >= 0, got {doc[k]!r}")
-    return t, r
-
-
-def _load_link(path, base, i, doc, scale):
-    where = f"links[{i}]"
-    if not isinstance(doc, dict):
-        raise FileFormatError(path, None, f"{where}: expected a mapping with 'file' or 'matrix', got {doc!r}")
-    unknown = sorted(set(doc) - LINK_KEYS)
-    if unknown:
-        raise FileFormatError(path, None, f"{where}: unknown key(s) {', '.join(unknown)} "
-                                          f"(expected some of {', '.join(sorted(LINK_KEYS))})")
-    if ("file" in doc) == ("matrix" in doc):
-        raise FileFormatError(path, None, f"{where}: give exactly one of 'file' and 'matrix'")
-    inverse = doc.get("inverse", False)
-    if not isinstance(inverse, bool):
-        raise FileFormatError(path, None, f"{where}.inverse: expected true or false, got {inverse!r}")
-    for key in ("name", "parent", "child"):
-        if key in doc and not isinstance(doc[key], str):
-            raise FileFormatError(path, None, f"{where}.{key}: expected a string, got {doc[key]!r}")
-    sigmas = _sigmas(path, doc, where)
-    if "file" in doc:
-        if not isinstance(doc["file"], str):
-            raise FileFormatError(path, None, f"{where}.file: expected a path, got {doc['file']!r}")
-        linked = Path(doc["file"])
-        linked = linked if linked.is_absolute() else base / linked
-        if not linked.is_file():
-            raise FileFormatError(path, None, f"{where}.file: {linked} does not exist")
-        try:
-            rec = read_transform_yaml(linked)
-        except FileFormatError as e:
-            raise FileFormatError(path, None, f"{where}.file: {e}") from None
-        if rec.transform_type != "rigid":
-            raise FileFormatError(path, None, f"{where}.file: {linked} holds a {rec.transform_type} transform; "
-                                              "a chain needs rigid transforms")
-        if sigmas is None and rec.covariance is None:
-            raise FileFormatError(path, None, f"{where}.file: {linked} has no covariance; add "
-                                              "sigma_translation_mm and sigma_rotation_deg to the link")
-        matrix, cov = rec.matrix, rec.covariance
-        name, parent, child, source = linked.stem, rec.parent, rec.child, str(linked)
-    else:
-        if sigmas is None:
-            raise FileFormatError(path, None, f"{where}: an inline matrix needs sigma_translation_m|mm and "
-                                              "sigma_rotation_rad|deg")
-        matrix = _numbers(path, f"{where}.matrix", doc["matrix"], (4, 4))
-        matrix[:3, 3] *= scale
-        try:
-            matrix = geometry.check_transform(matrix, name=f"{where}.matrix")
-        except GeometryError as e:
-            raise FileFormatError(path, None, str(e)) from None
-        cov, name, parent, child, source = None, f"link{i + 1}", "", "", "inline"
-    if sigmas is not None:
-        cov = np.diag(np.r_[sigmas[0], sigmas[1]] ** 2)
-    try:
-        return ChainLink(matrix=matrix, covariance=cov, name=doc.get("name", name), inverse=inverse,
-                         parent=doc.get("parent", parent), child=doc.get("child", child), source=source)
-    except CalibrationError as e:
-        raise FileFormatError(path, None, f"{where}: {e}") from None
-
-
-def load_chain(path):
-    """Read a chain YAML (format in the module docstring) into a :class:`Chain`.
-
-    Relative ``file`` paths are resolved against the chain file's folder. Errors raise
-    FileFormatError naming the chain file and the key (``links[2].sigma_rotation_deg: ...``).
-    """
-    path = Path(path)
-    doc = read_yaml_mapping(path, "keys units, links[, target_point_m]")
-    unknown = sorted(set(doc) - TOP_KEYS)
-    if unknown:
-        raise FileFormatError(path, None, f"unknown key(s) {', '.join(unknown)} "
-                                          f"(expected some of {', '.join(sorted(TOP_KEYS))})")
-    if "units" not in doc:
-        raise FileFormatError(path, None, "missing key 'units' (m or mm: the unit of inline matrix translations)")
-    if doc["units"] not in UNIT_SCALE:
-        raise FileFormatError(path, None, f"units: expected one of {sorted(UNIT_SCALE)}, got {doc['units']!r}")
-    links = doc.get("links")
-    if not isinstance(links, list) or not links:
-        raise FileFormatError(path, None, f"links: expected a non-empty list of links, got {links!r}")
-    key, scale = _one_of(path, doc, "chain", "target_point", LENGTH_SCALE)
-    target = np.zeros(3) if key is None else _numbers(path, key, doc[key], (3,)) * scale
-    base = path.parent
-    return Chain(links=[_load_link(path, base, i, d, UNIT_SCALE[doc["units"]]) for i, d in enumerate(links)],
-                 target_m=target, path=str(path), description=str(doc.get("description", "")))
-
-
-# --------------------------------------------------------------------------- report
-def _fmt(v, scale=1.0, digits=4):
-    return " / ".join(f"{x * scale:.{digits}f}" for x in v)
-
-
-def _markdown(analysis):
-    a = analysis
-    deg = 180.0 / np.pi
-    mc = a.monte_carlo
-    lines = [
-        "# Transform chain sensitivity", "",
-        f"Chain: `{a.first_frame}` → `{a.last_frame}`, {len(a.links)} links, T = L1 · L2 · … (left to right; "
-        "a link marked inverse is used as the inverse of its stored transform).", "",
-        f"Target point: ({_fmt(a.target_m, 1e3, 3)}) mm in `{a.last_frame}` → "
-        f"({_fmt(a.target_first_m, 1e3, 3)}) mm in `{a.first_frame}`.", "",
-        f"Std at the target (first-frame axes x / y / z): {_fmt(a.target_std_m, 1e3)} mm; "
-        f"root of the summed variances {np.sqrt(np.trace(a.target_covariance)) * 1e3:.4f} mm.", "",
-        f"Std of the composed rotation (x / y / z): {_fmt(a.rotation_std_rad, deg)} deg.", "",
-        "| # | link | inverse | σ translation x / y / z (mm) | σ rotation x / y / z (deg) "
-        "| share of translation variance at target | share of rotation variance | std at target x / y / z (mm) |",
-        "|---:|---|:---:|---|---|---:|---:|---|",
-    ]
-    for k, (l, c) in enumerate(zip(a.links, a.contributions), 1):
-        lines.append(f"| {k} | {l.name} | {'yes' if l.inverse else 'no'} | {_fmt(l.sigma_translation_m, 1e3)} "
-                     f"| {_fmt(l.sigma_rotation_rad, deg)} | {c.share_translation:.4f} | {c.share_rotation:.4f} "
-                     f"| {_fmt(c.target_std_m, 1e3)} |")
-    lines.append(f"| | **total** | | | | {a.share_translation.sum():.4f} | {a.share_rotation.sum():.4f} "
-                 f"| {_fmt(a.target_std_m, 1e3)} |")
-    lines.append("")
-    lines.append("σ: per-axis standard deviation of each stored transform (parent frame, the toolkit's "
-                 "perturbation convention); shares and std at the target are first order.")
-    if mc is not None:
-        lines += ["", f"Monte-Carlo check ({mc.n_samples} samples, seed {mc.seed}): empirical / first-order trace "
-                      f"ratio {mc.target_trace_ratio:.4f} for the target covariance, {mc.rotation_trace_ratio:.4f} "
-                      "for the rotation covariance."]
-    if a.frame_warnings:
-        lines += ["", "Warnings:", ""] + [f"- {w}" for w in a.frame_warnings]
-    return "\n".join(lines) + "\n"
-
-
-def _bar_chart_png(analysis):
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    names = [l.name for l in analysis.links]
-    y = np.arange(len(names))
-    fig = Figure(figsize=(7, 1.6 + 0.45 * len(names)), layout="constrained")
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    h = 0.38
-    ax.barh(y - h / 2, analysis.share_translation, h, label="translation variance at target")
-    ax.barh(y + h / 2, analysis.share_rotation, h, label="rotation variance")
-    ax.set_yticks(y, names)
-    ax.invert_yaxis()
-    ax.set_xlim(0, 1)
-    ax.set_xlabel("share of the chain's variance (first order)")
-    ax.set_title(f"{analysis.first_frame} → {analysis.last_frame}")
-    fig.legend(loc="outside lower center", ncol=2, fontsize=8)
-    ax.grid(axis="x", alpha=0.3)
-    return figure_png(fig)
-
-
-def _json_value(x):
-    if isinstance(x, np.ndarray):
-        return _json_value(x.tolist())
-    if isinstance(x, (list, tuple)):
-        return [_json_value(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _json_value(v) for k, v in x.items()}
-    if isinstance(x, (float, np.floating)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
-def _json(analysis):
-    a = analysis
-    mc = a.monte_carlo
-    doc = {
-        "first_frame": a.first_frame, "last_frame": a.last_frame, "units": "m, rad",
-        "matrix": a.matrix, "covariance": a.covariance,
-        "target_point_last_frame_m": a.target_m, "target_point_first_frame_m": a.target_first_m,
-        "target_covariance_m2": a.target_covariance, "target_std_m": a.target_std_m,
-        "rotation_std_rad": a.rotation_std_rad,
-        "links": [{"name": l.name, "inverse": l.inverse, "source": l.source, "parent": l.parent, "child": l.child,
-                   "matrix": l.matrix, "covariance": l.covariance, "sigma_translation_m": l.sigma_translation_m,
-                   "sigma_rotation_rad": l.sigma_rotation_rad, "share_translation": c.share_translation,
-                   "share_rotation": c.share_rotation, "target_std_m": c.target_std_m}
-                  for l, c in zip(a.links, a.contributions)],
-        "monte_carlo": None if mc is None else {
-            "n_samples": mc.n_samples, "seed": mc.seed, "pose_covariance": mc.pose_covariance,
-            "target_covariance_m2": mc.target_covariance, "target_trace_ratio": mc.target_trace_ratio,
-            "rotation_trace_ratio": mc.rotation_trace_ratio},
-        "frame_warnings": a.frame_warnings,
-    }
-    return json.dumps(_json_value(doc), indent=2) + "\n"
-
-
-def write_chain_report(analysis, out_dir):
-    """Write a chain analysis into ``out_dir``: ``chain_report.md`` (per-link table), ``chain_shares.png``
-    (bar chart of the shares), ``chain_analysis.json`` (every figure, metres and radians) and
-    ``chain_composed.yaml`` (the composed transform with its covariance, a transform YAML).
-    Returns a dict name → path."""
-    out = Path(out_dir)
-    return {
-        "markdown": atomic_write(out / "chain_report.md", analysis.to_markdown()),
-        "png": atomic_write(out / "chain_shares.png", _bar_chart_png(analysis)),
-        "json": atomic_write(out / "chain_analysis.json", _json(analysis)),
-        "yaml": write_transform_yaml(out / "chain_composed.yaml", analysis.to_record()),
-    }

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import geometry
-from ..errors import CameraError
+from ..errors import CameraError, VideoError
 from ..io.tum import visible_mask
 
 #: fewest corners a pose is computed from
@@ -90,22 +90,24 @@ def board_poses(views, times, board, camera, progress=True):
     return BoardPoses(np.array(keep_t), np.array(keep_T), np.array(rms), names, skipped)
 
 
-def board_poses_files(source, camera_yaml, board_yaml, out_tum, fps=30.0, progress=True):
+def board_poses_files(source, camera_yaml, board_yaml, out_tum, fps=30.0, progress=True, start=None):
     """``ambfpp video board-poses``: frames from a frames CSV (``file,frame_time``) or an image
-    folder (time = index / fps), the camera and board YAMLs; writes the poses T_cam_board as a
+    folder (times from :func:`pipelines.video.sources.frame_clock`: ``start + index / fps``, the
+    first image at ``start``, default one frame period), the camera and board YAMLs; writes the poses T_cam_board as a
     TUM file at the frame times. Returns :class:`BoardPoses`."""
     from pathlib import Path
 
     from ..io import read_camera_yaml, write_tum
-    from ..video.sources import read_frames_csv
+    from ..video.sources import frame_clock, read_frames_csv
     from .board import read_board_yaml
     from .sources import View, list_images
     source = Path(source)
-    if not (np.isfinite(fps) and fps > 0):
-        raise CameraError(f"board poses: fps must be a finite number > 0, got {fps!r}")
     if source.is_dir():
         files = list_images(source)
-        times = np.arange(len(files)) / float(fps)
+        try:
+            times = frame_clock(np.arange(len(files)), fps, start)
+        except VideoError as e:
+            raise CameraError(f"board poses: {e}") from None
     else:
         files, times = read_frames_csv(source)
     poses = board_poses([View(name=p.name, path=p) for p in files], times, read_board_yaml(board_yaml),

@@ -7,6 +7,7 @@ module                 format
 :mod:`.tum`            TUM pose files ``t tx ty tz qx qy qz qw``; the stamp-0 ("not visible") rule
 :mod:`.points`         paired-point CSV ``src_x,…,dst_z[,group]`` and points CSV ``x,y,z``
 :mod:`.transform_yaml` transform YAML (``parent``, ``child``, ``matrix``, residuals, covariance)
+:mod:`.chain_yaml`     chain YAML: transforms with their uncertainties, composed left to right
 :mod:`.camera_yaml`    ROS camera_calibration YAML (plumb_bob, rational_polynomial)
 :mod:`.stereo_yaml`    stereo calibration YAML (also readable by ``cv2.FileStorage``)
 :mod:`.frames`         frames CSV ``file,frame_time`` and frame-time CSVs
@@ -20,7 +21,7 @@ module                 format
 Every reader refuses what is wrong with one :class:`pipelines.errors.FileFormatError` naming
 the file, the line or key, and what was expected: missing files and directories, binary or
 non-UTF-8 files, deeply nested YAML, non-finite or physically absurd numbers (|coordinate| >
-1e6 m), stamps out of order where order matters, and names that would become paths. Every
+1e4 m), stamps out of order where order matters, and names that would become paths. Every
 writer goes through :func:`atomic_write` (temporary file + rename, the umask honoured, a full
 disk one error and no file). Heavy libraries (PyYAML, open3d, rosbags, OpenCV) are imported
 only by the functions that need them.
@@ -28,6 +29,7 @@ only by the functions that need them.
 
 from .base import (MAX_ABS_COORDINATE_M, PLAIN_NAME, UNIT_SCALE, atomic_write, check_coordinates, check_name,
                    content_lines, is_plain_name, parse_float, plain, read_bytes, read_lines, read_text)
+from .chain_yaml import CHAIN_SPEC, ChainFile, ChainLinkRecord, read_chain_yaml, write_chain_yaml
 from .camera_yaml import (CAMERA_YAML_KEYS, DISTORTION_MODELS, REFUSED_MODELS, CameraModel, check_camera_model,
                           read_camera_yaml, write_camera_yaml)
 from .frames import FRAMES_COLUMNS, FrameTimes, read_frame_times, read_frames_csv, write_frames_csv
@@ -52,6 +54,7 @@ _check_camera_model = check_camera_model
 __all__ = [
     "MAX_ABS_COORDINATE_M", "PLAIN_NAME", "UNIT_SCALE", "atomic_write", "check_coordinates", "check_name",
     "content_lines", "is_plain_name", "parse_float", "plain", "read_bytes", "read_lines", "read_text",
+    "CHAIN_SPEC", "ChainFile", "ChainLinkRecord", "read_chain_yaml", "write_chain_yaml",
     "CAMERA_YAML_KEYS", "DISTORTION_MODELS", "REFUSED_MODELS", "CameraModel", "check_camera_model",
     "read_camera_yaml", "write_camera_yaml",
     "FRAMES_COLUMNS", "FrameTimes", "read_frame_times", "read_frames_csv", "write_frames_csv",

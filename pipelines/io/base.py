@@ -20,12 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import geometry
 from ..errors import FileFormatError
 
 #: length units a file may declare, in metres
 UNIT_SCALE = {"m": 1.0, "mm": 1e-3}
-#: largest |coordinate| (metres) any reader accepts: a tracker, a robot or a scene is never 1000 km across
-MAX_ABS_COORDINATE_M = 1e6
+#: largest |coordinate| (metres) any reader accepts (one limit for the toolkit, see geometry)
+MAX_ABS_COORDINATE_M = geometry.MAX_ABS_COORDINATE_M
 #: a plain name: what a camera key or an object name may be, since it becomes a file or folder name
 PLAIN_NAME = re.compile(r"[A-Za-z0-9_.-]+")
 #: bytes looked at to tell a binary file from a text file

@@ -3,7 +3,7 @@ read) into an open3d legacy ``TriangleMesh`` in metres.
 
 A mesh file declares no unit: the caller says it (``units``: m or mm, as session.yaml's
 ``objects.<name>.units``). A missing file, a directory, an empty file, an unknown suffix, a
-file with no triangles, NaN coordinates or coordinates beyond 1e6 m raise FileFormatError
+file with no triangles, NaN coordinates or coordinates beyond 1e4 m raise FileFormatError
 naming the file.
 """
 

@@ -5,7 +5,7 @@
 * Points: header ``x,y,z`` (:func:`read_points`, :func:`write_points`).
 
 Metres unless a comment line ``# units: mm`` (or ``m``) comes before the header; other ``#``
-lines are comments. Every coordinate must be finite and within 1e6 m; a problem raises
+lines are comments. Every coordinate must be finite and within 1e4 m; a problem raises
 FileFormatError naming the file, the line and what was expected.
 """
 
@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FileFormatError
-from .base import UNIT_SCALE, atomic_write, check_coordinates, parse_float, read_lines
+from .base import MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, parse_float, read_lines
 
 PAIR_COLUMNS = ("src_x", "src_y", "src_z", "dst_x", "dst_y", "dst_z")
 POINT_COLUMNS = ("x", "y", "z")
@@ -96,8 +96,9 @@ def read_points(path):
 
 def _check_writable(path, P, what):
     P = np.asarray(P, dtype=np.float64)
-    if P.size and (not np.all(np.isfinite(P)) or np.abs(P).max() > 1e6):
-        raise FileFormatError(path, None, f"cannot write {what}: a coordinate is not finite or beyond 1e6 m")
+    if P.size and (not np.all(np.isfinite(P)) or np.abs(P).max() > MAX_ABS_COORDINATE_M):
+        raise FileFormatError(path, None, f"cannot write {what}: a coordinate is not finite or beyond "
+                                          f"{MAX_ABS_COORDINATE_M:g} m")
     return P
 
 

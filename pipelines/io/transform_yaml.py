@@ -4,7 +4,7 @@ Keys: ``parent``, ``child``, ``transform_type`` (rigid | similarity | affine), `
 of the translation), ``matrix`` (4×4 row-major, ``T_parent_child``), ``translation``,
 ``quaternion_xyzw`` (must agree with ``matrix`` when given), ``method``, ``n_samples``,
 ``residuals`` (named figures), optional 6×6 ``covariance`` (translation then rotation, m and
-rad); any other key is kept in :attr:`TransformRecord.extra`. Translations must be within 1e6 m.
+rad); any other key is kept in :attr:`TransformRecord.extra`. Translations must be within 1e4 m (10 km).
 """
 
 from dataclasses import dataclass, field
@@ -44,7 +44,7 @@ class TransformRecord:
 
 def write_transform_yaml(path, record):
     """Write a :class:`TransformRecord` as transform YAML (metres). A rigid record must hold a
-    rigid matrix (GeometryError otherwise); a non-finite or absurd translation (> 1e6 m) raises
+    rigid matrix (GeometryError otherwise); a non-finite or absurd translation (> 1e4 m) raises
     FileFormatError and nothing is written."""
     import yaml
     M = np.asarray(record.matrix, dtype=np.float64)
@@ -141,6 +141,11 @@ def read_transform_yaml(path):
         if geometry.rotation_angle(R.T @ geometry.nearest_rotation(M[:3, :3])) > 1e-6:
             raise FileFormatError(path, qline, "quaternion_xyzw disagrees with the rotation of matrix")
     cov = yaml_matrix(path, doc, "covariance", (6, 6), lines=lines) if doc.get("covariance") is not None else None
+    if cov is not None:
+        try:
+            cov = geometry.check_covariance(cov)
+        except GeometryError as e:
+            raise FileFormatError(path, lines.get("covariance"), str(e)) from None
     try:
         n_samples = int(doc.get("n_samples", 0) or 0)
     except (TypeError, ValueError):

@@ -79,7 +79,7 @@ def read_tum(path, skip_invalid=False, keep_hidden=False):
     module docstring).
 
     path: the file. Strict by default: the first malformed line (wrong column count, text, NaN,
-    |coordinate| > 1e6 m, a quaternion that is not unit) raises FileFormatError (file, line,
+    |coordinate| > 1e4 m, a quaternion that is not unit) raises FileFormatError (file, line,
     what was expected). ``skip_invalid=True`` leaves such lines out and reports them in
     ``skipped`` instead. ``keep_hidden``: keep hidden (stamp-0) lines in place (time 0, identity
     pose) instead of leaving them out. Stamps of visible poses that do not increase strictly
@@ -140,7 +140,7 @@ def write_tum(path, times, T, comment=None):
 
     Only visible poses are written: a time of exactly 0 would read back as "not visible" (the
     stamp-0 rule), so it is refused, as are times that are not finite or do not increase
-    strictly, translations that are not finite or beyond 1e6 m (FileFormatError) and rotations
+    strictly, translations that are not finite or beyond 1e4 m (FileFormatError) and rotations
     that are not rigid (GeometryError); nothing is written then.
     """
     times = np.asarray(times, dtype=np.float64).ravel()

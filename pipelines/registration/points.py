@@ -18,7 +18,7 @@ from ..io import TransformRecord
 #: precision resolves (9 decimals over a few centimetres is already 1e-7 relative)
 DEGENERACY_TOL = 1e-6
 #: coordinates beyond this (metres) are refused as physically absurd (a unit slip, or garbage)
-MAX_COORDINATE_M = 1e4
+MAX_COORDINATE_M = geometry.MAX_ABS_COORDINATE_M
 
 
 @dataclass

@@ -59,14 +59,15 @@ class PairedFrames:
                 f"dropped: {drops} (max gap {self.max_gap_s * 1e3:.1f} ms)")
 
 
-def pair_frames(frame_times, tracker_times, T_tracker, offset_s, max_gap_s=None, frame_index=None):
+def pair_frames(frame_times, tracker_times, T_tracker, offset_s, max_gap_s=None, frame_index=None, name="tracker"):
     """The tracker pose of every video frame, interpolated at frame time + offset_s.
 
     frame_times (N,) s (video clock); tracker_times (M,) s in recorded order, 0 = hidden;
     T_tracker (M, 4, 4) metres (hidden rows are ignored); offset_s: pose_tracker(t + offset_s)
     matches the frame at t. max_gap_s: largest spacing of two tracker samples interpolated
     across (default: 2.5 × the median spacing of the visible samples). frame_index (N,) int:
-    frame numbers to carry (default 0..N−1).
+    frame numbers to carry (default 0..N−1). name: what the tracker stream is (e.g. its file),
+    for messages.
     Returns :class:`PairedFrames`. Raises SyncError on bad shapes or NaN (see :func:`pose_stream`).
     """
     ft = np.atleast_1d(np.asarray(frame_times, dtype=np.float64))
@@ -78,7 +79,7 @@ def pair_frames(frame_times, tracker_times, T_tracker, offset_s, max_gap_s=None,
     idx = np.arange(len(ft)) if frame_index is None else np.asarray(frame_index, dtype=np.int64)
     if idx.shape != ft.shape:
         raise SyncError(f"pair_frames: {len(idx)} frame indices for {len(ft)} frame times")
-    stream = pose_stream(tracker_times, T_tracker, max_gap_s, "tracker")
+    stream = pose_stream(tracker_times, T_tracker, max_gap_s, name)
     tq = ft + float(offset_s)
     status = stream.locate(tq)
     ok = status == STATUS_OK
@@ -113,7 +114,8 @@ def sync_pair(tracker_path, frames_path, offset_s, tum_out, index_out, max_gap_s
     frame index CSV. Returns :class:`PairedFrames`."""
     tracker = read_tracker_tum(tracker_path)
     frames = read_frame_times(frames_path)
-    paired = pair_frames(frames.times, tracker.times, tracker.T, offset_s, max_gap_s, frames.index)
+    paired = pair_frames(frames.times, tracker.times, tracker.T, offset_s, max_gap_s, frames.index,
+                         name=str(tracker_path))
     if paired.counts[STATUS_OK] == 0:
         raise SyncError(f"no frame could be paired ({paired.summary()}); check offset_s and that the files "
                         f"share a clock (frames {frames.times[0]:.3f}..{frames.times[-1]:.3f} s)")

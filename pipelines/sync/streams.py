@@ -127,6 +127,8 @@ def pose_stream(times, T, max_gap_s=None, name="stream"):
         raise SyncError(f"{name}: {np.count_nonzero(~np.isfinite(t))} timestamps are NaN or infinite")
     hidden = ~visible_mask(t)
     vis = np.flatnonzero(~hidden)
+    if len(vis) == 0:
+        raise SyncError(f"{name}: the tool is never visible (all {len(t)} samples are stamped 0 = hidden)")
     if len(vis) < 2:
         raise SyncError(f"{name}: {len(vis)} visible samples (of {len(t)}; stamp 0 = hidden), need at least 2")
     tv = t[vis]

@@ -127,9 +127,10 @@ class DeinterlaceRun:
 
 
 def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=False, topic=None, fps=None,
-                      top_first=True, threshold=COMB_THRESHOLD, min_fraction=0.2, progress=True, warn=print):
+                      start=None, top_first=True, threshold=COMB_THRESHOLD, min_fraction=0.2, progress=True, warn=print):
     """Detect interlacing in ``source`` (image folder, video file or bag topic; see
-    :func:`pipelines.video.sources.iter_frames`) and write deinterlaced frames.
+    :func:`pipelines.video.sources.iter_frames`; ``fps`` and ``start``, the time of the first frame,
+    set the clock of a folder or video file) and write deinterlaced frames.
 
     Writes ``out_dir/interlace.csv`` (index, name, time, comb_ratio, interlaced) and, unless
     ``detect_only``, PNG frames in ``out_dir/frames/`` with ``out_dir/frames.csv`` (file, frame_time,
@@ -150,7 +151,7 @@ def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=Fals
     out = Path(out_dir)
     rows, written = [], []
     fields = ("top", "bottom") if top_first else ("bottom", "top")
-    for fr in tqdm(iter_frames(source, topic=topic, fps=fps, warn=warn), desc="deinterlace", unit="frame",
+    for fr in tqdm(iter_frames(source, topic=topic, fps=fps, warn=warn, start=start), desc="deinterlace", unit="frame",
                    disable=not progress):
         ratio = comb_ratio(fr.image)
         rows.append((fr.index, fr.name, fr.time, ratio, ratio > threshold))

@@ -25,13 +25,27 @@ class Frame:
     fps: float
 
 
-def iter_frames(source, topic=None, fps=None, warn=print):
+def frame_clock(index, fps, start=None):
+    """Times (s) of frames ``index`` (int or array) of a source without a clock of its own (an
+    image folder, a video file): ``start + index / fps``, the first frame at ``start``. The default
+    start is one frame period (1 / fps), never 0: a pose written at time 0 would read back as "not
+    visible" (the TUM stamp-0 rule, :mod:`pipelines.io.tum`), so frame 0 would lose its pose.
+    Raises VideoError for a start or fps that is not finite and > 0."""
+    if not (np.isfinite(fps) and fps > 0):
+        raise VideoError(f"fps must be a finite number > 0, got {fps!r}")
+    start = 1.0 / fps if start is None else float(start)
+    if not (np.isfinite(start) and start > 0):
+        raise VideoError(f"start time must be a finite number > 0 s, got {start!r}")
+    return start + np.asarray(index) / float(fps)
+
+
+def iter_frames(source, topic=None, fps=None, warn=print, start=None):
     """Yield the frames of ``source``.
 
-    source: a folder of images (times = index / fps), a video file (times = index / its frame
-    rate), or a ``.bag`` file with ``topic`` (times from the message headers). ``fps``
-    overrides the rate (default: the video's own, else 30 Hz). Unreadable images are skipped
-    with a warning.
+    source: a folder of images or a video file (times from :func:`frame_clock`: ``start + index /
+    fps``, start default one frame period), or a ``.bag`` file with ``topic`` (times from the
+    message headers). ``fps`` overrides the rate (default: the video's own, else 30 Hz).
+    Unreadable images are skipped with a warning.
     """
     import cv2
     source = Path(source)
@@ -43,7 +57,7 @@ def iter_frames(source, topic=None, fps=None, warn=print):
             if img is None:
                 warn(f"warning: {p}: unreadable image, skipped")
                 continue
-            yield Frame(i, i / rate, img, p.stem, rate)
+            yield Frame(i, float(frame_clock(i, rate, start)), img, p.stem, rate)
     elif source.suffix == ".bag":
         if not topic:
             raise VideoError(f"{source}: a bag needs --topic (the image topic to read)")
@@ -61,7 +75,7 @@ def iter_frames(source, topic=None, fps=None, warn=print):
                 ok, img = cap.read()
                 if not ok:
                     break
-                yield Frame(i, i / rate, img, f"frame{i:06d}", rate)
+                yield Frame(i, float(frame_clock(i, rate, start)), img, f"frame{i:06d}", rate)
                 i += 1
         finally:
             cap.release()
