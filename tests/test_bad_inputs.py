@@ -64,6 +64,28 @@ def only_schema_h5(path):
         f.attrs["schema_version"] = 1
 
 
+def toy_session(mutate):
+    """A callable that writes the 3-frame toy session (tests/session_support.py) beside ``path``
+    (its session.yaml) and then breaks it with ``mutate(root)``."""
+    def make(path):
+        from session_support import make_toy_session
+        make_toy_session(path.parent, n_frames=3)
+        mutate(path.parent)
+    return make
+
+
+def _edit(path, fn):
+    path.write_text(fn(path.read_text()))
+
+
+def _swap_poses(root):
+    p = root / "poses" / "left_phantom.tum"
+    lines = p.read_text().splitlines(keepends=True)
+    body = [i for i, ln in enumerate(lines) if not ln.startswith("#")]
+    lines[body[0]], lines[body[1]] = lines[body[1]], lines[body[0]]
+    p.write_text("".join(lines))
+
+
 # (id, files: name -> text | bytes | callable(path), argv (files by name, OUT = the output path), expected text)
 CASES = [
     ("points-collinear", {"p.csv": collinear_pairs()}, ["register", "points", "p.csv", "--method", "rigid", "-o", "OUT"],
@@ -117,6 +139,17 @@ CASES = [
                                                    "objects:\n  drill: {id: 1, marker: d.tum, mesh: m.ply, "
                                                    "marker_to_object: M.yaml, keypoints: [0, 0, 0.1]}\n"},
      ["session", "build", "spec.yaml", "--out", "OUT"], "keypoints"),
+    ("package-unsorted-pose-tum", {"s/session.yaml": toy_session(_swap_poses)},
+     ["package", "s/session.yaml", "-o", "OUT", "--backend", "raycast", "--no-progress"], "left_phantom.tum"),
+    ("package-nan-frame-time", {"s/session.yaml": toy_session(
+        lambda r: _edit(r / "left" / "frames.csv", lambda t: t.replace(",1000.0\n", ",nan\n")))},
+     ["package", "s/session.yaml", "-o", "OUT", "--backend", "raycast", "--no-progress"], "frames.csv"),
+    ("render-object-name-dotdot", {"s/session.yaml": toy_session(
+        lambda r: _edit(r / "session.yaml", lambda t: t.replace("  drill:", "  ../drill:", 1)))},
+     ["render", "s/session.yaml", "--out", "OUT", "--backend", "raycast"], "session.yaml"),
+    ("render-mesh-garbage", {"s/session.yaml": toy_session(
+        lambda r: (r / "meshes" / "drill.stl").write_bytes(b"solid \x00\xff" + bytes(range(256)) * 3))},
+     ["render", "s/session.yaml", "--out", "OUT", "--backend", "raycast"], "drill.stl"),
 ]
 
 

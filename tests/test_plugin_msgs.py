@@ -13,8 +13,8 @@ AMBF_MD5 = {
     "ObjectCmd": "091c255bd5039de21056e952538cf83c",
     "WorldCmd": "6941ddbc8f8196cff4beb0278a6ad79d",
     "WorldState": "6e545bb4d1457db0c1ee58df8e46d570",
-    # not pinned by AMBF's docs; pinned here so a change to the .msg file is seen
-    "ObjectState": "5c41957ade5befe08be9e8f0ca23c5c4",
+    # AMBF's ObjectState.msg has `std_msgs/String identifier` right after `sim_step`
+    "ObjectState": "3dc87d37c7ec8f949bfbd135c2cfe5a8",
 }
 
 

@@ -290,7 +290,7 @@ def sync_estimate(tracker_path, video_path, max_offset_s=0.5, plot_path=None, ou
     """``ambfpp sync estimate``: read the tracker TUM (stamp-0 lines = hidden,
     :func:`read_tracker_tum`) and the video pose TUM (strict), run :func:`estimate_time_offset`
     (``kwargs`` go to it), write its plot to ``plot_path`` and, if ``out_path`` is given, a YAML
-    with ``offset_s``, ``offset_std_s``, ``peak_correlation``, ``overlap_s`` and the inputs.
+    with ``offset_s``, ``offset_std_s`` (null when unknown), ``peak_correlation``, ``overlap_s`` and the inputs.
     Returns :class:`OffsetEstimate`."""
     tracker = read_tracker_tum(tracker_path)
     video = read_tum(video_path)
@@ -300,7 +300,8 @@ def sync_estimate(tracker_path, video_path, max_offset_s=0.5, plot_path=None, ou
     if out_path is not None:
         import yaml
         from ..io import atomic_write
-        doc = {"offset_s": float(est.offset_s), "offset_std_s": float(est.offset_std_s),
+        std = float(est.offset_std_s)
+        doc = {"offset_s": float(est.offset_s), "offset_std_s": std if np.isfinite(std) else None,
                "peak_correlation": float(est.peak_correlation), "overlap_s": float(est.overlap_s),
                "meaning": "the tracker pose for a frame stamped t is the one at t + offset_s",
                "tracker": str(tracker_path), "video": str(video_path)}
