@@ -42,7 +42,17 @@ T_OPENCV_AMBFCAM = np.array([[0.0, 1.0, 0.0, 0.0],
                              [0.0, 0.0, 0.0, 1.0]])
 
 #: reasons an input pose is rejected, in the order they are checked
-REJECT_REASONS = ("hidden", "nan", "non_unit", "out_of_order")
+REJECT_REASONS = ("hidden", "nan", "non_unit", "future", "out_of_order")
+#: the reason counted when an accepted input composes to a pose that may not be published
+OUTPUT_REJECT = "rejected_output"
+#: largest | ‖q‖ − 1 | of an outgoing quaternion (the chain's quaternion products keep it ~1e-15)
+OUTPUT_QUATERNION_TOL = 1e-6
+#: largest gain (singular value of the 3×3 block) of an affine pre-transform: a haptic or similarity
+#: registration changes lengths by a factor of a few, never by a thousand
+AFFINE_MAX_GAIN = 1e3
+
+#: largest world scale (AMBF units per metre): 1000 is a world modelled in millimetres
+MAX_SCALE = 1e3
 
 #: smallest |det| of an affine pre-transform's 3×3 block (a near-singular map is an error)
 AFFINE_MIN_DET = 1e-9
@@ -66,24 +76,37 @@ class PoseChain:
     pre_is_rigid: bool
     fast: tuple
 
+    @property
+    def output_limit(self):
+        """Largest |coordinate| of a commanded position, AMBF units: ``scale`` ·
+        ``geometry.MAX_ABS_COORDINATE_M`` (a world pose beyond 10 km is garbage)."""
+        return self.scale * geometry.MAX_ABS_COORDINATE_M
+
 
 def make_chain(T_world_tracker=None, scale=1.0, T_pre=None, T_post=None):
     """Validate the links of a plugin chain and precompute it.
 
-    T_world_tracker: (4, 4) rigid, metres (default identity). scale: finite > 0 (AMBF units per
-    metre). T_pre: (4, 4) rigid or affine (last row [0, 0, 0, 1], det(M) > 0); default identity.
-    T_post: (4, 4) rigid; default identity. Returns a :class:`PoseChain`. Raises GeometryError
-    naming the link that is wrong.
+    T_world_tracker: (4, 4) rigid, metres (default identity). scale: finite, in (0, MAX_SCALE]
+    (AMBF units per metre). T_pre: (4, 4) rigid or affine (last row [0, 0, 0, 1], det(M) > 0,
+    largest singular value <= AFFINE_MAX_GAIN); default identity. T_post: (4, 4) rigid; default
+    identity. Every link's translation must be within ``geometry.MAX_ABS_COORDINATE_M`` metres, so
+    only an absurd input can make the composed pose overflow (:func:`check_output` catches that).
+    Returns a :class:`PoseChain`. Raises GeometryError naming the link that is wrong.
     """
     W = np.eye(4) if T_world_tracker is None else geometry.check_transform(T_world_tracker, name="T_world_tracker")
     Q = np.eye(4) if T_post is None else geometry.check_transform(T_post, name="T_post")
+    for name, M in (("T_world_tracker", W), ("T_post", Q)):
+        if np.abs(M[:3, 3]).max() > geometry.MAX_ABS_COORDINATE_M:
+            raise GeometryError(f"{name}: translation beyond {geometry.MAX_ABS_COORDINATE_M:g} m (wrong units?)")
     try:
         s = float(scale)
     except (TypeError, ValueError):
         raise GeometryError(f"scale: expected a number, got {scale!r}") from None
-    if not np.isfinite(s) or s <= 0:
-        raise GeometryError(f"scale: must be finite and > 0, got {scale!r}")
+    if not np.isfinite(s) or s <= 0 or s > MAX_SCALE:
+        raise GeometryError(f"scale: must be finite, > 0 and <= {MAX_SCALE:g}, got {scale!r}")
     P, rigid = _check_pre(T_pre)
+    if np.abs(P[:3, 3]).max() > geometry.MAX_ABS_COORDINATE_M:
+        raise GeometryError(f"T_pre: translation beyond {geometry.MAX_ABS_COORDINATE_M:g} m (wrong units?)")
     R_pre = P[:3, :3] if rigid else geometry.nearest_rotation(P[:3, :3])
     left_rotation = geometry.check_rotation(W[:3, :3] @ R_pre)
     left = W @ P
@@ -106,6 +129,10 @@ def _check_pre(T_pre):
         raise GeometryError(f"T_pre: expected a finite 4×4 matrix, got shape {P.shape}")
     if np.abs(P[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
         raise GeometryError(f"T_pre: last row must be [0, 0, 0, 1], got {P[3].tolist()}")
+    gain = float(np.linalg.svd(P[:3, :3], compute_uv=False)[0])
+    if gain > AFFINE_MAX_GAIN:
+        raise GeometryError(f"T_pre: the affine map stretches lengths by {gain:.3g} (more than {AFFINE_MAX_GAIN:g}); "
+                            "wrong units?")
     det = np.linalg.det(P[:3, :3])
     if det <= AFFINE_MIN_DET:
         what = "a reflection (det < 0)" if det < 0 else f"singular (det {det:.3g})"
@@ -186,15 +213,19 @@ class InputCheck:
         return None if self.reason is not None else geometry.pose_to_transform(self.position, self.quaternion_xyzw)
 
 
-def check_input(position, quaternion_xyzw, stamp=None, last_stamp=None, tol=geometry.QUATERNION_TOL):
+def check_input(position, quaternion_xyzw, stamp=None, last_stamp=None, tol=geometry.QUATERNION_TOL,
+                now=None, future_margin=None):
     """Decide whether a tracker pose may drive an object.
 
     position (3,) metres; quaternion_xyzw (4,); stamp: header stamp in integer nanoseconds (so
     comparisons are exact; None for an unstamped ``geometry_msgs/Pose``); last_stamp: stamp of the
-    last accepted pose, same unit (None if none).
+    last accepted pose, same unit (None if none); now, future_margin: the node's clock and the
+    allowed lead of a stamp over it, integer ns (None: no future check).
     Checked in order: ``hidden`` (stamp exactly 0: the Atracsys bridge's "tool not visible"),
     ``nan`` (any NaN/inf in position or quaternion), ``non_unit`` (| ‖q‖ − 1 | > tol, as
-    ``geometry.check_quaternion``; within tol q is normalised), ``out_of_order`` (stamp <=
+    ``geometry.check_quaternion``; within tol q is normalised), ``future`` (stamp > now +
+    future_margin: a clock jump or garbage; the caller must not take it as the last accepted
+    stamp, or every later correct pose would be out of order), ``out_of_order`` (stamp <=
     last_stamp). Returns an :class:`InputCheck`.
     """
     if stamp is not None and stamp == 0:
@@ -208,6 +239,29 @@ def check_input(position, quaternion_xyzw, stamp=None, last_stamp=None, tol=geom
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if abs(n - 1.0) > tol:
         return InputCheck("non_unit", f"quaternion_xyzw: not a unit quaternion (norm {n:.6g}, tolerance {tol:g})")
+    if stamp is not None and now is not None and future_margin is not None and stamp > now + future_margin:
+        return InputCheck("future", f"stamp {stamp * 1e-9:.9f} s is {(stamp - now) * 1e-9:.3g} s ahead of the node's "
+                                    f"clock (margin {future_margin * 1e-9:g} s)")
     if stamp is not None and last_stamp is not None and stamp <= last_stamp:
         return InputCheck("out_of_order", f"stamp {stamp * 1e-9:.9f} s <= last accepted {last_stamp * 1e-9:.9f} s")
     return InputCheck(None, "", p, (q[0] / n, q[1] / n, q[2] / n, q[3] / n))
+
+
+def check_output(position, quaternion_xyzw, limit):
+    """Whether a composed pose may be published: None when it may, else a one-line reason.
+
+    position (3,) AMBF units; quaternion_xyzw (4,); limit: largest |coordinate| (AMBF units,
+    :attr:`PoseChain.output_limit`). Refused: any NaN/inf (e.g. a finite 1e308 input times
+    ``scale: 2``), a coordinate beyond ``limit``, or | ‖q‖ − 1 | > :data:`OUTPUT_QUATERNION_TOL`.
+    Plain Python floats: about 1 µs on the per-message path.
+    """
+    p = tuple(position)
+    q = tuple(quaternion_xyzw)
+    if not all(map(math.isfinite, p + q)):
+        return f"composed pose holds NaN/inf (position {p!r:.120})"
+    if max(map(abs, p)) > limit:
+        return f"composed position beyond {limit:g} AMBF units (position {p!r:.120})"
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if abs(n - 1.0) > OUTPUT_QUATERNION_TOL:
+        return f"composed quaternion is not unit (norm {n:.9g})"
+    return None

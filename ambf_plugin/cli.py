@@ -8,7 +8,7 @@ def _plugin(args):
         from .camera_adf import camera_adf_files
         print(camera_adf_files(args.camera, args.output, name=args.name, near=args.near, far=args.far,
                                parent=args.parent, pose=args.pose, rectified=args.rectified,
-                               publish_depth=args.publish_depth))
+                               publish_depth=args.publish_depth, into=args.into, names=args.names))
         return
     if not args.config:
         raise SystemExit("ambfpp plugin: give --config scene.yaml (or a subcommand: camera-adf)")
@@ -29,13 +29,21 @@ def register(sub):
     p.add_argument("--node-name", default="ambfpp_plugin", help="ROS node name (default ambfpp_plugin)")
     psub = p.add_subparsers(dest="plugin_command", required=False, metavar="SUBCOMMAND")
     adf = psub.add_parser("camera-adf", help="AMBF camera block (ADF YAML) matching a calibrated camera")
-    adf.add_argument("camera", help="camera YAML (ROS camera_calibration)")
-    adf.add_argument("--name", default="microscope_left", help="AMBF camera name")
+    adf.add_argument("camera", help="camera YAML (ROS camera_calibration), or a stereo YAML (both cameras, "
+                     "rectified, with their baseline)")
+    adf.add_argument("--name", default=None, help="AMBF camera name (default: the YAML's camera_name)")
+    adf.add_argument("--names", nargs=2, metavar=("LEFT", "RIGHT"), default=None,
+                     help="stereo YAML: the two AMBF camera names (default: its left_camera / right_camera)")
+    adf.add_argument("--into", metavar="ADF", default=None,
+                     help="update (or add) the camera block(s) in this ADF in place, e.g. launch_config/adf/world.yaml; "
+                          "the rest of the file, comments included, is kept")
     adf.add_argument("--parent", default=None, help="AMBF parent body of the camera (optional)")
-    adf.add_argument("--near", type=float, default=0.01, help="near clipping plane, m (default 0.01)")
-    adf.add_argument("--far", type=float, default=10.0, help="far clipping plane, m (default 10)")
+    adf.add_argument("--near", type=float, default=None, help="near clipping plane, m (default 0.01; with --into: "
+                     "the block's own)")
+    adf.add_argument("--far", type=float, default=None, help="far clipping plane, m (default 10; with --into: "
+                     "the block's own)")
     adf.add_argument("--pose", help="transform YAML: the camera's (OpenCV) pose in the parent, T_parent_camera "
-                     "(e.g. the hand-eye result; default identity)")
+                     "(e.g. the hand-eye result; default identity; with --into: the block's own pose)")
     adf.add_argument("--rectified", action="store_true",
                      help="the rectified camera of a stereo pair (intrinsics from P, no distortion)")
     adf.add_argument("--publish-depth", action="store_true", help="also publish depth images")

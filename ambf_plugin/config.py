@@ -12,6 +12,7 @@ Example::
     status_rate_hz: 1                      # ~status publish rate (default 1)
     log_period_s: 5                        # period of the rospy.loginfo status lines (default 5; 0: off)
     quaternion_tolerance: 0.001            # max | |q| - 1 | of an input quaternion (default 1e-3)
+    future_margin_s: 1.0                   # an input stamped further ahead of the node's clock is refused
     namespace: /ambf/env/                  # AMBF's topic prefix (default /ambf/env/)
     tf: {parent_frame: world}              # optional: also broadcast poses on /tf (or tf: true)
     objects:
@@ -25,6 +26,8 @@ Example::
         topic: /atracsys/Microscope/measured_cp
         T_post: hand_eye.yaml              # X = T_marker_cam (OpenCV camera frame)
         optical_frame: opencv              # opencv (default) | ambf; see "Cameras"
+        calibration: left.yaml             # optional: ROS camera_calibration YAML → camera_info
+        camera_info_frame: microscope_left_optical   # frame_id of camera_info (default <tf_frame>_optical)
       stylus:
         kind: body
         topic: /haptic/measured_cp
@@ -38,13 +41,17 @@ Top-level keys (no others are accepted):
 * ``objects`` (required, non-empty mapping): AMBF object name → object (below). A name is a ROS
   name (letters, digits, ``_``, ``/`` between parts; starts with a letter).
 * ``world`` (mapping, optional): ``T_world_tracker`` (transform, rigid, default identity) and
-  ``scale`` (number > 0, default 1).
+  ``scale`` (number in (0, 1000], default 1: AMBF units per metre, 1000 = a world in mm).
 * ``rate_hz`` (number > 0, default 50): every object's last good command is re-sent when it has
   not been sent for about one period, so AMBF's 0.5 s watchdog never drops it.
 * ``status_rate_hz`` (number > 0, default 1): rate of the ``~status`` topic.
 * ``log_period_s`` (number >= 0, default 5): period of the status log lines; 0 disables them.
-* ``quaternion_tolerance`` (number > 0, default ``pipelines.geometry.QUATERNION_TOL`` = 1e-3):
-  an input quaternion with | ‖q‖ − 1 | above it is rejected (``non_unit``), within it normalised.
+* ``quaternion_tolerance`` (number in (0, 0.5], default ``pipelines.geometry.QUATERNION_TOL`` =
+  1e-3): an input quaternion with | ‖q‖ − 1 | above it is rejected (``non_unit``), within it
+  normalised (the upper bound keeps a zero quaternion from ever reaching the division).
+* ``future_margin_s`` (number in (0, 3600], default 1): an input whose ``header.stamp`` is more
+  than this ahead of the node's clock (``rospy.Time.now()``) is rejected (``future``) and does
+  not become the last accepted stamp, so one wild stamp never freezes a tool.
 * ``namespace`` (string, default ``/ambf/env/``): prefix of AMBF's command topics.
 * ``tf`` (``false`` (default), ``true``, or a mapping ``{parent_frame: NAME}``; ``true`` means
   parent_frame ``world``): broadcast every published command's pose on ``/tf``
@@ -77,6 +84,18 @@ Object keys:
   looks the same way. ``ambf``: the chain already ends in AMBF's camera frame.
 * ``command_topic`` (string, optional): replaces the default command topic.
 * ``tf_frame`` (string, optional, default the object name): child frame name on /tf.
+* ``calibration`` (camera only, optional): a ROS camera_calibration YAML
+  (``pipelines.io.read_camera_yaml``; relative to the scene's folder). The node then publishes
+  ``sensor_msgs/CameraInfo`` on ``<camera namespace>/camera_info`` (the command topic's folder,
+  e.g. ``/ambf/env/cameras/microscope_left/camera_info``) with every command of that camera,
+  stamped as the command.
+* ``camera_info_frame`` (camera with ``calibration`` only; default ``<tf_frame>_optical``): the
+  ``header.frame_id`` of its camera_info: the OpenCV optical frame (x right, y down, z forward).
+  With ``tf`` on it is broadcast as a fixed child of ``tf_frame``.
+
+Ranges, checked at load: every transform's translation within
+``pipelines.geometry.MAX_ABS_COORDINATE_M`` (1e4 m); an affine ``T_pre`` stretches lengths by at
+most ``chain.AFFINE_MAX_GAIN``; a fixed object's world pose within ``scale`` · 1e4 m.
 
 The chain (module :mod:`ambf_plugin.chain`)::
 
@@ -110,27 +129,33 @@ import importlib.util
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
 from pipelines import geometry
 from pipelines.errors import AmbfppError, FileFormatError, GeometryError
-from pipelines.io import UNIT_SCALE, read_transform_yaml, read_yaml_mapping
+from pipelines.io import UNIT_SCALE, CameraModel, read_camera_yaml, read_transform_yaml, read_yaml_mapping
 from pipelines.io.spec import AnyOf, Array, Bool, Choice, Key, MapOf, Mapping, Number, SpecError, String
 
-from .chain import T_OPENCV_AMBFCAM, make_chain, world_pose
+from .chain import MAX_SCALE, T_OPENCV_AMBFCAM, check_output, make_chain, world_pose
 
-TOP_KEYS = ("objects", "world", "rate_hz", "status_rate_hz", "log_period_s", "quaternion_tolerance", "namespace",
-            "tf")
+TOP_KEYS = ("objects", "world", "rate_hz", "status_rate_hz", "log_period_s", "quaternion_tolerance",
+            "future_margin_s", "namespace", "tf")
 WORLD_KEYS = ("T_world_tracker", "scale")
-OBJECT_KEYS = ("kind", "topic", "type", "pose", "T_pre", "T_post", "optical_frame", "command_topic", "tf_frame")
+OBJECT_KEYS = ("kind", "topic", "type", "pose", "T_pre", "T_post", "optical_frame", "command_topic", "tf_frame",
+               "calibration", "camera_info_frame")
 TRANSFORM_KEYS = ("file", "inverse", "matrix", "translation", "quaternion_xyzw", "units", "transform_type")
 TF_KEYS = ("parent_frame",)
 KINDS = ("body", "camera")
 INPUT_TYPES = ("PoseStamped", "TransformStamped", "Pose")
 OPTICAL_FRAMES = ("opencv", "ambf")
 DEFAULTS = {"rate_hz": 50.0, "status_rate_hz": 1.0, "log_period_s": 5.0,
-            "quaternion_tolerance": geometry.QUATERNION_TOL, "namespace": "/ambf/env/"}
+            "quaternion_tolerance": geometry.QUATERNION_TOL, "future_margin_s": 1.0, "namespace": "/ambf/env/"}
+#: largest quaternion_tolerance: beyond 0.5 a quaternion of norm ~0 (all zeros) could pass and be divided by
+MAX_QUATERNION_TOLERANCE = 0.5
+#: largest future_margin_s (s): a tracker clock an hour ahead is not a margin but a wrong clock
+MAX_FUTURE_MARGIN_S = 3600.0
 TF_DEFAULT_PARENT = "world"
 #: a ROS graph name: parts of letters, digits and '_' (each starting with a letter) joined by '/'
 _NAME = r"[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*"
@@ -149,7 +174,9 @@ TRANSFORM_SPEC = AnyOf(
 OBJECT_SPEC = Mapping({"kind": Key(Choice(*KINDS), required=True, what=" or ".join(KINDS)), "topic": _TOPIC,
                        "type": Choice(*INPUT_TYPES), "pose": TRANSFORM_SPEC, "T_pre": TRANSFORM_SPEC,
                        "T_post": TRANSFORM_SPEC, "optical_frame": Choice(*OPTICAL_FRAMES), "command_topic": _TOPIC,
-                       "tf_frame": String(TOPIC_RE, "a frame name")})
+                       "tf_frame": String(TOPIC_RE, "a frame name"),
+                       "calibration": String(what="a camera calibration YAML path", nonempty=True),
+                       "camera_info_frame": String(TOPIC_RE, "a frame name")})
 #: the declarative spec of a scene YAML (keys in the module docstring)
 SCENE_SPEC = Mapping({
     "objects": Key(MapOf(OBJECT_SPEC, key=String(NAME_RE, "an AMBF object name (letters, digits, '_', '/')"),
@@ -161,6 +188,7 @@ SCENE_SPEC = Mapping({
     "status_rate_hz": Key(Number(minimum=0.0), default=DEFAULTS["status_rate_hz"]),
     "log_period_s": Key(Number(minimum=0.0, inclusive=True), default=DEFAULTS["log_period_s"]),
     "quaternion_tolerance": Key(Number(minimum=0.0), default=DEFAULTS["quaternion_tolerance"]),
+    "future_margin_s": Key(Number(minimum=0.0), default=DEFAULTS["future_margin_s"]),
     "namespace": Key(String(NAMESPACE_RE, "a namespace that starts and ends with '/' (e.g. /ambf/env/)"),
                      default=DEFAULTS["namespace"]),
     "tf": Key(AnyOf(Bool(), Mapping({"parent_frame": String(TOPIC_RE, "a frame name")}),
@@ -181,7 +209,9 @@ class ObjectConfig:
     """One AMBF object: ``name``, ``kind`` (body|camera), ``topic`` and ``input_type`` (None for a
     fixed object), ``command_topic``, ``chain`` (:class:`~ambf_plugin.chain.PoseChain`, the camera
     frame conversion included), ``fixed_pose`` (4×4 world pose in AMBF units for a fixed object,
-    else None), ``tf_frame``, and ``sources`` (key → where each transform came from)."""
+    else None), ``tf_frame``, ``sources`` (key → where each transform came from), and for a
+    camera with a ``calibration``: ``camera_model`` (:class:`pipelines.io.CameraModel`, pixels),
+    ``camera_info_topic`` (``<camera namespace>/camera_info``) and ``camera_info_frame``."""
 
     name: str
     kind: str
@@ -192,6 +222,9 @@ class ObjectConfig:
     fixed_pose: object = None
     tf_frame: str = ""
     sources: dict = field(default_factory=dict)
+    camera_model: Optional[CameraModel] = None
+    camera_info_topic: Optional[str] = None
+    camera_info_frame: Optional[str] = None
 
     @property
     def fixed(self):
@@ -200,8 +233,9 @@ class ObjectConfig:
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """A validated scene: ``objects`` (tuple of :class:`ObjectConfig`), rates, tolerance, the tf
-    parent frame (None: no tf), ``T_world_tracker`` (4×4, m), ``scale`` and the file's ``path``."""
+    """A validated scene: ``objects`` (tuple of :class:`ObjectConfig`), rates, tolerance,
+    ``future_margin_s`` (s an input stamp may lead the node's clock), the tf parent frame (None:
+    no tf), ``T_world_tracker`` (4×4, m), ``scale`` and the file's ``path``."""
 
     path: str
     objects: tuple
@@ -213,6 +247,7 @@ class SceneConfig:
     tf_parent: object
     T_world_tracker: np.ndarray
     scale: float
+    future_margin_s: float = DEFAULTS["future_margin_s"]
 
     @property
     def topics(self):
@@ -282,6 +317,10 @@ def read_transform_spec(path, key, spec, base=None, allow_affine=False):
                           + (" (give the world's scale with world.scale)" if "T_world_tracker" in key else ""))
     if inverse:
         M = _invert(path, key, M, ttype)
+    where = file_key if "file" in spec else _join(key, "matrix" if "matrix" in spec else "translation")
+    if np.abs(M[:3, 3]).max() > geometry.MAX_ABS_COORDINATE_M:
+        raise ConfigError(path, where, f"translation {np.abs(M[:3, 3]).max():.6g} m is beyond "
+                                       f"{geometry.MAX_ABS_COORDINATE_M:g} m (physically impossible; wrong units?)")
     return TransformSpec(matrix=M, transform_type=ttype, source=source)
 
 
@@ -352,8 +391,12 @@ def _object(path, key, name, doc, world, scale, namespace):
         raise ConfigError(path, key, "give exactly one of 'topic' (a tracked object) and 'pose' (a fixed object)")
     if "pose" in doc and "type" in doc:
         raise ConfigError(path, _join(key, "type"), "a fixed object (pose) has no input type")
-    if kind != "camera" and "optical_frame" in doc:
-        raise ConfigError(path, _join(key, "optical_frame"), "only a camera has an optical frame")
+    for camera_key, what in (("optical_frame", "an optical frame"), ("calibration", "a calibration"),
+                             ("camera_info_frame", "a camera_info frame")):
+        if kind != "camera" and camera_key in doc:
+            raise ConfigError(path, _join(key, camera_key), f"only a camera has {what}")
+    if "camera_info_frame" in doc and "calibration" not in doc:
+        raise ConfigError(path, _join(key, "camera_info_frame"), "needs 'calibration' (the camera_info it names)")
     sources = {}
     specs = {}
     for link in ("T_pre", "T_post", "pose"):
@@ -377,8 +420,32 @@ def _object(path, key, name, doc, world, scale, namespace):
     else:
         topic = input_type = None
         fixed_pose = world_pose(chain, specs["pose"])
+        pose = geometry.transform_to_pose(fixed_pose)
+        problem = check_output(pose[0].tolist(), pose[1].tolist(), chain.output_limit)
+        if problem:
+            raise ConfigError(path, _join(key, "pose"), problem)
+    camera = {}
+    if "calibration" in doc:
+        camera["camera_model"], sources["calibration"] = _calibration(path, _join(key, "calibration"),
+                                                                      doc["calibration"])
+        camera["camera_info_topic"] = command_topic.rsplit("/", 1)[0] + "/camera_info"
+        camera["camera_info_frame"] = _check(path, String(TOPIC_RE, "a frame name"),
+                                             doc.get("camera_info_frame", f"{tf_frame}_optical"),
+                                             _join(key, "camera_info_frame"))
     return ObjectConfig(name=name, kind=kind, topic=topic, input_type=input_type, command_topic=command_topic,
-                        chain=chain, fixed_pose=fixed_pose, tf_frame=tf_frame, sources=sources)
+                        chain=chain, fixed_pose=fixed_pose, tf_frame=tf_frame, sources=sources, **camera)
+
+
+def _calibration(path, key, name):
+    """(CameraModel, resolved path) of a camera's ``calibration`` (relative to the scene's folder)."""
+    p = Path(name).expanduser()
+    full = p if p.is_absolute() else Path(path).parent / p
+    if not full.is_file():
+        raise ConfigError(path, key, f"no such file '{name}' (looked in {full.parent.resolve()})")
+    try:
+        return read_camera_yaml(full), str(full)
+    except FileFormatError as e:
+        raise ConfigError(path, key, str(e)) from None
 
 
 def _tf_parent(path, value):
@@ -414,6 +481,15 @@ def load_scene(path):
     if "T_world_tracker" in world_doc:
         W = read_transform_spec(path, "world.T_world_tracker", world_doc["T_world_tracker"]).matrix
     scale = world_doc.get("scale", 1.0)
+    if scale > MAX_SCALE:
+        raise ConfigError(path, "world.scale", f"must be <= {MAX_SCALE:g} (AMBF units per metre; 1000 = a world in "
+                                               f"millimetres), got {scale:g}")
+    if doc["quaternion_tolerance"] > MAX_QUATERNION_TOLERANCE:
+        raise ConfigError(path, "quaternion_tolerance", f"must be <= {MAX_QUATERNION_TOLERANCE:g} (a larger tolerance "
+                                                        f"lets a near-zero quaternion through), got "
+                                                        f"{doc['quaternion_tolerance']:g}")
+    if doc["future_margin_s"] > MAX_FUTURE_MARGIN_S:
+        raise ConfigError(path, "future_margin_s", f"must be <= {MAX_FUTURE_MARGIN_S:g} s, got {doc['future_margin_s']:g}")
     rates = {k: doc[k] for k in ("rate_hz", "status_rate_hz", "log_period_s", "quaternion_tolerance")}
     namespace = doc["namespace"]
     tf_parent = _tf_parent(path, doc["tf"])
@@ -423,13 +499,19 @@ def load_scene(path):
     return SceneConfig(path=str(path), objects=objects, rate_hz=rates["rate_hz"],
                        status_rate_hz=rates["status_rate_hz"], log_period_s=rates["log_period_s"],
                        quaternion_tolerance=rates["quaternion_tolerance"], namespace=namespace, tf_parent=tf_parent,
-                       T_world_tracker=W, scale=scale)
+                       T_world_tracker=W, scale=scale, future_margin_s=doc["future_margin_s"])
 
 
 def _check_unique(path, objects):
     """Two objects may share an input topic only with the same type, and never a command topic."""
-    types, commands = {}, {}
+    types, commands, infos = {}, {}, {}
     for o in objects:
+        if o.camera_info_topic is not None:
+            if o.camera_info_topic in infos:
+                raise ConfigError(path, f"objects.{o.name}.command_topic",
+                                  f"its camera_info topic {o.camera_info_topic} is already used by "
+                                  f"objects.{infos[o.camera_info_topic]}")
+            infos[o.camera_info_topic] = o.name
         if o.command_topic in commands:
             raise ConfigError(path, f"objects.{o.name}.command_topic",
                               f"{o.command_topic} is already commanded by objects.{commands[o.command_topic]}")

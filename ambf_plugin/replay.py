@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipelines import geometry
 from pipelines.errors import PluginError
 
 #: how often (wall seconds) replay_files prints a progress line
@@ -135,6 +134,43 @@ def replay_schedule(trajectories, hide=None, names=None):
                           hidden=np.concatenate(hidden)[order] | in_hide, loop_gap_s=float(np.median(spacings)))
 
 
+@dataclass
+class ReplayPlan:
+    """What :func:`replay_files` publishes, loaded from TUM files: ``schedule`` (:class:`ReplaySchedule`)
+    and, in its order, ``t_xyz`` (N, 3) metres and ``q_xyzw`` (N, 4) unit quaternions with w >= 0
+    (identity for hidden samples)."""
+
+    schedule: ReplaySchedule
+    t_xyz: np.ndarray
+    q_xyzw: np.ndarray
+
+
+def _rigid_to_pose(T):
+    """(t (N, 3), q_xyzw (N, 4), w >= 0) of transforms that are rigid already (from read_tum): one
+    batched scipy conversion, without geometry.transform_to_pose's re-check (an SVD per pose)."""
+    from scipy.spatial.transform import Rotation
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    q = Rotation.from_matrix(T[:, :3, :3]).as_quat() if len(T) else np.zeros((0, 4))
+    return T[:, :3, 3].copy(), np.where(q[:, 3:4] < 0, -q, q)
+
+
+def load_replay(tum_paths, hide=None) -> ReplayPlan:
+    """Read TUM pose files and build what :func:`replay_files` publishes (no ROS).
+
+    tum_paths: TUM files (``t tx ty tz qx qy qz qw``: s, m, xyzw; stamp-0 lines are hidden samples),
+    read with :func:`pipelines.io.read_tum` (``keep_hidden=True``): every check and error message
+    (file and line) is that reader's. hide: (start_s, end_s) intervals as in :func:`replay_schedule`.
+    Vectorised: 100 000 lines load in a fraction of a second (``bench/replay_load.py``).
+    Returns :class:`ReplayPlan`. Raises FileFormatError for a malformed file, PluginError as
+    :func:`replay_schedule`.
+    """
+    from pipelines.io import read_tum
+    trajectories = [read_tum(p, keep_hidden=True) for p in tum_paths]
+    schedule = replay_schedule(trajectories, hide=hide, names=[str(p) for p in tum_paths])
+    t_xyz, q_xyzw = _rigid_to_pose(schedule.T)
+    return ReplayPlan(schedule, t_xyz, q_xyzw)
+
+
 def _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers):
     if not tum_paths:
         raise PluginError("replay: give at least one TUM file")
@@ -183,12 +219,10 @@ def replay_files(tum_paths, topics, rate=1.0, loop=False, frame_id="tracker", hi
     Returns :class:`ReplayResult` (and prints it). Raises PluginError if the files and topics do
     not pair up, a file cannot be paced, or no ROS master answers.
     """
-    from pipelines.io import read_tum
     out = out or sys.stdout
     _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers)
-    trajectories = [read_tum(p, keep_hidden=True) for p in tum_paths]
-    schedule = replay_schedule(trajectories, hide=hide, names=[str(p) for p in tum_paths])
-    t_xyz, q_xyzw = geometry.transform_to_pose(schedule.T)
+    plan = load_replay(tum_paths, hide=hide)
+    schedule, t_xyz, q_xyzw = plan.schedule, plan.t_xyz, plan.q_xyzw
 
     import rosgraph
     import rospy

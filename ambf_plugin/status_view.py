@@ -43,6 +43,8 @@ MASTER_RETRY_S = 5.0
 REFRESH_S = 0.5
 #: a status older than this (s) is shown as stale
 STALE_S = 3.0
+#: the status counters summed in the "rejected" column (everything refused but "hidden")
+REJECTED_KEYS = ("nan", "non_unit", "future", "out_of_order", "rejected_output")
 
 
 def _hex(rgb):
@@ -67,7 +69,8 @@ def format_status(status):
 
     status: the dict the plugin node publishes on ``~status`` (see :mod:`ambf_plugin.node`):
     ``node``, ``uptime_s``, ``master`` {up, restarts}, ``objects`` {name: {kind, input_hz,
-    output_hz, received, accepted, hidden, nan, non_unit, out_of_order, last_reject, position}}.
+    output_hz, received, accepted, hidden, nan, non_unit, future, out_of_order, rejected_output,
+    last_reject, position}}; the "rejected" column sums :data:`REJECTED_KEYS`.
     Missing keys are shown as ``-``. Returns :class:`StatusText`; rates in Hz, positions in AMBF
     world units (metres unless the scene sets a scale).
     """
@@ -78,7 +81,7 @@ def format_status(status):
     rows = [f"{'object':<18}{'kind':<7}{'in Hz':>7}{'out Hz':>8}{'accepted':>10}{'hidden':>8}"
             f"{'rejected':>9}  {'position':<26}reject"]
     for name, o in sorted((status.get("objects") or {}).items()):
-        rejected = sum(int(o.get(k) or 0) for k in ("nan", "non_unit", "out_of_order"))
+        rejected = sum(int(o.get(k) or 0) for k in REJECTED_KEYS)
         pos = o.get("position")
         pos_text = "-" if not pos else "(" + ", ".join(f"{v:.3f}" for v in pos) + ")"
         reject = o.get("last_reject") or {}

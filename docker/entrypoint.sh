@@ -20,7 +20,11 @@
 # stopped when it exits (SIGTERM, SIGINT, or one of the essential processes ending). It prints
 # where to point the browser, then "ambfpp-desktop: ready". Environment (defaults in brackets):
 #
-#   VNC_PASSWORD              the VNC password (required; VNC uses only its first 8 characters)
+#   VNC_PASSWORD              the VNC password (required unless VNC_PASSWORD_FILE; VNC uses only its first
+#                             8 characters). Read once, then removed: the script re-executes itself without
+#                             it, so no process it runs (nor the script itself) has it in its environment;
+#                             x11vnc gets it in a private file that it deletes once read
+#   VNC_PASSWORD_FILE         a file whose first line is the password (e.g. a docker secret), instead
 #   VNC_INSECURE_NO_PASSWORD  1: allow starting without a password (same as --no-password)
 #   DISPLAY_NUM [:1]  GEOMETRY [1280x800]  DEPTH [24]  VNC_PORT [5901]  NOVNC_PORT [6080]
 #   NOVNC_LISTEN [127.0.0.1]  (the docker image sets 0.0.0.0: a container's port mapping needs it)
@@ -42,6 +46,7 @@ die() { printf '%s: error: %s\n' "$PROG" "$*" >&2; exit 2; }
 usage() { sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed -e '$d' -e 's/^# \{0,1\}//'; }
 
 # ----------------------------------------------------------------------------- arguments
+ARGS=("$@")
 MODE=full
 NO_PASSWORD=${VNC_INSECURE_NO_PASSWORD:-0}
 IMAGE=${PREVIEW_IMAGE:-}
@@ -59,11 +64,36 @@ while [ $# -gt 0 ]; do
     shift
 done
 
+# The password: into a private file, out of every environment, before anything else runs.
+# /proc/<pid>/environ shows the environment a process was started with, whatever `unset` does later,
+# so a password given in VNC_PASSWORD is written to a mode-600 file and the script re-executes
+# itself (same pid) without it; the new run reads the file into a shell variable (never exported)
+# and deletes it. Only x11vnc ever gets the password, in its own file ($RUN/vncpass, below).
+VNC_PW=""
+if [ -n "${AMBFPP_VNC_PASSFILE:-}" ]; then            # our own re-execution
+    passfile=$AMBFPP_VNC_PASSFILE
+    unset AMBFPP_VNC_PASSFILE
+    [ -f "$passfile" ] && [ -O "$passfile" ] || die "internal: password file $passfile is missing or not ours"
+    IFS= read -r VNC_PW <"$passfile" || [ -n "$VNC_PW" ]
+    rm -f "$passfile"
+    unset passfile
+elif [ -n "${VNC_PASSWORD:-}" ]; then
+    passfile=$(umask 077 && mktemp "${TMPDIR:-/tmp}/ambfpp-vncpass.XXXXXX") || die "cannot make a private file for the VNC password in ${TMPDIR:-/tmp}"
+    printf '%s\n' "$VNC_PASSWORD" >"$passfile"
+    unset VNC_PASSWORD
+    export AMBFPP_VNC_PASSFILE=$passfile
+    exec "${BASH:-bash}" "${BASH_SOURCE[0]}" "${ARGS[@]}"
+elif [ -n "${VNC_PASSWORD_FILE:-}" ]; then
+    [ -r "$VNC_PASSWORD_FILE" ] || die "VNC_PASSWORD_FILE: cannot read '$VNC_PASSWORD_FILE'"
+    IFS= read -r VNC_PW <"$VNC_PASSWORD_FILE" || [ -n "$VNC_PW" ]
+fi
+unset VNC_PASSWORD
+
 # The password is checked before anything starts.
-if [ -z "${VNC_PASSWORD:-}" ]; then
-    [ "$NO_PASSWORD" = 1 ] || die "VNC_PASSWORD is not set: give a VNC password (only its first 8 characters count), or start with --no-password / VNC_INSECURE_NO_PASSWORD=1 to let anyone who reaches the port in"
+if [ -z "$VNC_PW" ]; then
+    [ "$NO_PASSWORD" = 1 ] || die "VNC_PASSWORD is not set: give a VNC password (VNC_PASSWORD or VNC_PASSWORD_FILE; only its first 8 characters count), or start with --no-password / VNC_INSECURE_NO_PASSWORD=1 to let anyone who reaches the port in"
     warn "no VNC password: anyone who can reach the noVNC port gets the desktop"
-elif [ ${#VNC_PASSWORD} -gt 8 ]; then
+elif [ ${#VNC_PW} -gt 8 ]; then
     warn "VNC authentication uses only the first 8 characters of VNC_PASSWORD"
 fi
 
@@ -190,6 +220,13 @@ trap 'exit 130' INT
 
 RUN=$(mktemp -d "${TMPDIR:-/tmp}/ambfpp-desktop.XXXXXX")
 LOG_DIR=${LOG_DIR:-$RUN/logs}
+# x11vnc reads the password from this file (not its command line, where ps shows it) and deletes it
+vnc_auth=(-nopw)
+if [ -n "$VNC_PW" ]; then
+    (umask 077 && printf '%s\n' "$VNC_PW" >"$RUN/vncpass")
+    vnc_auth=(-passwdfile "rm:$RUN/vncpass")
+fi
+unset VNC_PW
 mkdir -p "$LOG_DIR"
 
 # ----------------------------------------------------------------------------- display
@@ -227,13 +264,6 @@ if [ "$WINDOW_MANAGER" != none ]; then
 fi
 
 # ----------------------------------------------------------------------------- VNC + noVNC
-vnc_auth=(-nopw)
-if [ -n "${VNC_PASSWORD:-}" ]; then
-    # x11vnc reads the password from a file (not the command line, where ps shows it) and deletes it
-    (umask 077 && printf '%s\n' "$VNC_PASSWORD" >"$RUN/vncpass")
-    vnc_auth=(-passwdfile "rm:$RUN/vncpass")
-fi
-unset VNC_PASSWORD
 start x11vnc 1 x11vnc -display ":$DISPLAY_NUM" "${xargs_auth[@]}" -rfbport "$VNC_PORT" -localhost -noipv6 \
     -forever -shared -noxdamage -norc -desktop "AMBF++" "${vnc_auth[@]}"
 wait_for "x11vnc on 127.0.0.1:$VNC_PORT" 15 "${PIDS[-1]}" listening "$VNC_PORT"

@@ -165,3 +165,165 @@ def test_cli_with_pose_file(tmp_path, rng, capsys):
     write_transform_yaml(tmp_path / "A.yaml", TransformRecord(np.diag([2.0, 1, 1, 1]), transform_type="affine"))
     with pytest.raises(PluginError, match="must be rigid"):
         camera_adf_files(tmp_path / "cam.yaml", pose=tmp_path / "A.yaml")
+
+
+# --------------------------------------------------------------------------- names, --into, stereo
+from pathlib import Path  # noqa: E402
+
+from ambf_plugin.camera_adf import is_stereo_yaml, update_adf_text  # noqa: E402
+from pipelines.io import write_stereo_yaml  # noqa: E402
+
+WORLD = Path(__file__).resolve().parents[1] / "launch_config" / "adf" / "world.yaml"
+
+
+def _named(name, **kw):
+    m = ideal_model(**kw)
+    m.name = name
+    return m
+
+
+def test_the_name_comes_from_camera_name(tmp_path):
+    write_camera_yaml(tmp_path / "right.yaml", _named("microscope_right", fx=2300.0, fy=2300.0))
+    doc = yaml.safe_load(camera_adf_files(tmp_path / "right.yaml"))
+    assert doc["cameras"] == ["microscope_right"] and doc["microscope_right"]["name"] == "microscope_right"
+    assert yaml.safe_load(camera_adf_files(tmp_path / "right.yaml", name="other"))["cameras"] == ["other"]
+    with pytest.raises(PluginError, match="camera name is empty.*--name"):
+        camera_adf(_named(""))
+
+
+def _comments(text):
+    return [ln.split("#", 1)[1] for ln in text.splitlines() if "#" in ln]
+
+
+def test_into_updates_the_block_and_keeps_the_rest_of_the_world(tmp_path):
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD.read_text())
+    before_text = world.read_text()
+    before = yaml.safe_load(before_text)
+    write_camera_yaml(tmp_path / "right.yaml", _named("microscope_right", fx=1800.0, fy=1800.0))
+    msg = camera_adf_files(tmp_path / "right.yaml", into=world)
+    assert msg.startswith(f"updated {world}: AMBF camera 'microscope_right'")
+    text = world.read_text()
+    after = yaml.safe_load(text)
+    cam, old = after["microscope_right"], before["microscope_right"]
+    assert cam["field view angle"] == pytest.approx(2 * math.atan(H / (2 * 1800.0)), abs=1e-15)
+    assert cam["publish image resolution"] == {"width": W, "height": H}
+    assert cam["publish depth resolution"] == {"width": W, "height": H}
+    # without --pose / --near / --far the block keeps its pose, clipping planes and publish flags
+    for k in ("location", "look at", "up", "clipping plane", "publish image", "publish image interval", "monitor"):
+        assert cam[k] == old[k], k
+    assert {k: v for k, v in after.items() if k != "microscope_right"} == \
+        {k: v for k, v in before.items() if k != "microscope_right"}
+    assert _comments(text) == _comments(before_text)                 # every comment, in order
+    import difflib
+    diff = [d for d in difflib.unified_diff(before_text.splitlines(), text.splitlines(), n=0, lineterm="")
+            if d[:1] in "+-" and d[:3] not in ("+++", "---")]
+    assert sorted(diff) == sorted(["-  field view angle: 0.35", "-  publish image resolution: {width: 640, height: 480}",
+                                   f"+  field view angle: {cam['field view angle']!r}",
+                                   f"+  publish image resolution: {{width: {W}, height: {H}}}",
+                                   f"+  publish depth resolution: {{width: {W}, height: {H}}}"]), diff
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["right.yaml", "world.yaml"]   # no temporary left
+
+
+def test_into_with_pose_moves_the_block_and_the_scene_still_loads(tmp_path, rng):
+    from test_scene_adf import scene_problems
+    import shutil
+    adf = tmp_path / "adf"
+    shutil.copytree(WORLD.parent, adf)
+    T = random_transform(rng, scale=0.2)
+    write_transform_yaml(tmp_path / "X.yaml", TransformRecord(T, parent="world", child="microscope_left",
+                                                             method="test", n_samples=1))
+    write_camera_yaml(tmp_path / "left.yaml", _named("microscope_left"))
+    camera_adf_files(tmp_path / "left.yaml", into=adf / "world.yaml", pose=tmp_path / "X.yaml", near=0.02, far=3.0)
+    cam = yaml.safe_load((adf / "world.yaml").read_text())["microscope_left"]
+    np.testing.assert_allclose(vec(cam["location"]), T[:3, 3], atol=1e-15)
+    R = ambf_set_view(vec(cam["location"]), vec(cam["look at"]), vec(cam["up"]))
+    np.testing.assert_allclose(R, T[:3, :3] @ R_CV_AMBF, atol=1e-12)
+    assert cam["clipping plane"] == {"near": 0.02, "far": 3.0}
+    assert "# tracked: /atracsys/Microscope/measured_cp" in (adf / "world.yaml").read_text()
+    assert scene_problems(adf / "launch.yaml") == []
+
+
+def test_into_adds_a_missing_camera_to_a_block_list(tmp_path):
+    adf = tmp_path / "w.yaml"
+    adf.write_text("# my world\nnamespace: /ambf/env/\ncameras:   # the cameras\n  - cam_a\n\ncam_a:\n"
+                   "  name: cam_a  # keep me\n  location: {x: 0.0, y: 0.0, z: 1.0}\n"
+                   "  look at: {x: 0.0, y: 0.0, z: 0.0}\n  up: {x: 0.0, y: 1.0, z: 0.0}\n")
+    write_camera_yaml(tmp_path / "b.yaml", _named("cam_b"))
+    camera_adf_files(tmp_path / "b.yaml", into=adf)
+    text = adf.read_text()
+    doc = yaml.safe_load(text)
+    assert doc["cameras"] == ["cam_a", "cam_b"]
+    assert doc["cam_b"]["name"] == "cam_b" and doc["cam_b"]["publish image resolution"] == {"width": W, "height": H}
+    assert doc["cam_a"] == {"name": "cam_a", "location": {"x": 0.0, "y": 0.0, "z": 1.0},
+                            "look at": {"x": 0.0, "y": 0.0, "z": 0.0}, "up": {"x": 0.0, "y": 1.0, "z": 0.0}}
+    assert "# keep me" in text and "# the cameras" in text and text.startswith("# my world\n")
+
+
+def test_into_refuses_what_it_cannot_edit_and_writes_nothing(tmp_path):
+    adf = tmp_path / "w.yaml"
+    original = "cameras: [cam]\ncam: {name: cam, location: {x: 0, y: 0, z: 1}}\n"
+    adf.write_text(original)
+    write_camera_yaml(tmp_path / "c.yaml", _named("cam"))
+    with pytest.raises(PluginError, match=r"w\.yaml: cam: the block is not an indented mapping"):
+        camera_adf_files(tmp_path / "c.yaml", into=adf)
+    assert adf.read_text() == original
+
+
+def _stereo_doc(baseline=0.025):
+    import cv2
+    K = np.array([[2400.0, 0, (W - 1) / 2], [0, 2400.0, (H - 1) / 2], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.01, -0.02, 0.005]))[0]
+    Tv = np.array([-baseline, 0.001, 0.0005])
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K, np.zeros(5), K, np.zeros(5), (W, H), R, Tv.reshape(3, 1),
+                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    T_rl = np.eye(4)
+    T_rl[:3, :3], T_rl[:3, 3] = R, Tv
+    return {"image_width": W, "image_height": H, "left_camera": "microscope_left", "right_camera": "microscope_right",
+            "units": "m", "R": R, "T": Tv, "T_right_left": T_rl, "E": np.eye(3), "F": np.eye(3), "baseline_m":
+            float(np.linalg.norm(Tv)), "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q, "rms_px": 0.1, "n_pairs": 10}
+
+
+def test_stereo_yaml_gives_both_rectified_cameras_a_baseline_apart(tmp_path):
+    doc = _stereo_doc()
+    write_stereo_yaml(tmp_path / "stereo.yaml", doc)
+    assert is_stereo_yaml(tmp_path / "stereo.yaml")
+    adf = yaml.safe_load(camera_adf_files(tmp_path / "stereo.yaml"))
+    assert adf["cameras"] == ["microscope_left", "microscope_right"]
+    left, right = adf["microscope_left"], adf["microscope_right"]
+    assert np.linalg.norm(vec(right["location"]) - vec(left["location"])) == pytest.approx(doc["baseline_m"], abs=1e-12)
+    # rectified: both look the same way, the baseline along the image x axis, focal length from P1
+    R_l = ambf_set_view(vec(left["location"]), vec(left["look at"]), vec(left["up"]))
+    R_r = ambf_set_view(vec(right["location"]), vec(right["look at"]), vec(right["up"]))
+    np.testing.assert_allclose(R_l, R_r, atol=1e-9)
+    np.testing.assert_allclose(R_l, doc["R1"].T @ R_CV_AMBF, atol=1e-12)
+    x_img = R_l @ np.linalg.inv(R_CV_AMBF) @ [1.0, 0, 0]                # the rectified image's x in the parent
+    d = vec(right["location"]) - vec(left["location"])
+    assert abs(d @ x_img) == pytest.approx(doc["baseline_m"], abs=1e-9)
+    assert left["field view angle"] == pytest.approx(2 * math.atan(H / (2 * doc["P1"][1, 1])), abs=1e-15)
+    # into the world: both blocks updated, everything else kept
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD.read_text())
+    before = yaml.safe_load(world.read_text())
+    msg = camera_adf_files(tmp_path / "stereo.yaml", into=world)
+    assert "'microscope_left' and 'microscope_right'" in msg and f"baseline {doc['baseline_m']:.6g} m" in msg
+    after = yaml.safe_load(world.read_text())
+    for name in ("microscope_left", "microscope_right"):
+        assert after[name]["field view angle"] == pytest.approx(adf[name]["field view angle"], abs=1e-15)
+        assert after[name]["location"] == before[name]["location"]
+    assert after["main_camera"] == before["main_camera"] and after["light_top"] == before["light_top"]
+    with pytest.raises(PluginError, match="different names"):
+        camera_adf_files(tmp_path / "stereo.yaml", names=["a", "a"])
+
+
+def test_cli_into_and_names(tmp_path, capsys):
+    from pipelines.cli import main
+    write_stereo_yaml(tmp_path / "stereo.yaml", _stereo_doc())
+    world = tmp_path / "world.yaml"
+    world.write_text(WORLD.read_text())
+    assert not main(["plugin", "camera-adf", str(tmp_path / "stereo.yaml"), "--names", "stereo_l", "stereo_r",
+                     "--into", str(world)])
+    assert "updated" in capsys.readouterr().out
+    doc = yaml.safe_load(world.read_text())
+    assert doc["cameras"][-2:] == ["stereo_l", "stereo_r"] and doc["stereo_r"]["name"] == "stereo_r"
+    assert update_adf_text(world.read_text(), [], where="w") == world.read_text()

@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 from scipy.linalg import polar
 from scipy.spatial.transform import Rotation
 
-from ambf_plugin.chain import T_OPENCV_AMBFCAM, check_input, command_pose, make_chain, world_pose
+from ambf_plugin.chain import (OUTPUT_QUATERNION_TOL, T_OPENCV_AMBFCAM, check_input, check_output, command_pose,
+                               make_chain, world_pose)
 from ambf_plugin.config import ConfigError, load_scene, read_transform_spec, tf_available
 from pipelines.errors import AmbfppError, GeometryError
 from pipelines.io import TransformRecord, read_transform_yaml, write_transform_yaml
@@ -86,8 +87,15 @@ def test_a_rigid_matrix_given_as_pre_is_the_plain_product():
 
 
 @pytest.mark.parametrize("kw, msg", [
-    ({"scale": 0.0}, "scale: must be finite and > 0"),
-    ({"scale": float("nan")}, "scale: must be finite and > 0"),
+    ({"scale": 0.0}, "scale: must be finite, > 0 and <= 1000"),
+    ({"scale": float("nan")}, "scale: must be finite, > 0 and <= 1000"),
+    ({"scale": 1e308}, "scale: must be finite, > 0 and <= 1000"),
+    ({"T_post": np.array([[1.0, 0, 0, 1e308], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])},
+     "T_post: translation beyond 10000 m"),
+    ({"T_world_tracker": np.array([[1.0, 0, 0, 0], [0, 1, 0, -2e4], [0, 0, 1, 0], [0, 0, 0, 1]])},
+     "T_world_tracker: translation beyond 10000 m"),
+    ({"T_pre": np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 1e5], [0, 0, 0, 1]])}, "T_pre: translation beyond"),
+    ({"T_pre": np.diag([1e4, 1.0, 1.0, 1.0])}, "T_pre: the affine map stretches lengths by 1e\\+04"),
     ({"T_pre": np.diag([1.0, 1.0, -1.0, 1.0])}, "reflection"),
     ({"T_pre": np.diag([1.0, 1.0, 0.0, 1.0])}, "singular"),
     ({"T_pre": np.array([[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]])}, "last row"),
@@ -142,6 +150,32 @@ def test_check_input_normalises_within_tolerance_and_honours_the_tolerance():
     np.testing.assert_allclose(v.T[:3, 3], [0.1, 0.2, 0.3])
     assert check_input([0, 0, 0], q * 1.005, T0).reason == "non_unit"
     assert check_input([0, 0, 0], q * 1.005, T0, tol=0.01).accepted
+
+
+def test_check_input_future_stamps():
+    """A stamp more than the margin ahead of the node's clock is `future`; within it, accepted."""
+    margin = 1_000_000_000
+    v = check_input([0, 0, 0], [0, 0, 0, 1], T0 + margin + 1, None, now=T0, future_margin=margin)
+    assert v.reason == "future" and "ahead of the node's clock" in v.detail
+    assert check_input([0, 0, 0], [0, 0, 0, 1], T0 + margin, None, now=T0, future_margin=margin).accepted
+    # future is decided before out-of-order: a wild stamp is never taken as the last one either way
+    assert check_input([0, 0, 0], [0, 0, 0, 1], T0 + 10**15, T0 + 5, now=T0, future_margin=margin).reason == "future"
+    # hidden (stamp 0) and NaN still come first; without a clock there is no future check
+    assert check_input([0, 0, 0], [0, 0, 0, 1], 0, None, now=T0, future_margin=margin).reason == "hidden"
+    assert check_input([0, 0, 0], [0, 0, 0, 1], T0 + 10**15, None).accepted
+
+
+def test_check_output_refuses_overflow_range_and_non_unit():
+    chain = make_chain(scale=2.0)
+    p, q = command_pose(chain, (1e308, 1e308, 1e308), (0.0, 0.0, 0.0, 1.0))   # finite input, scale 2 → inf
+    assert not np.all(np.isfinite(p))
+    assert "NaN/inf" in check_output(p, q, chain.output_limit)
+    assert chain.output_limit == 2.0 * 1e4
+    assert "beyond 20000" in check_output((0.0, 2.5e4, 0.0), (0, 0, 0, 1.0), chain.output_limit)
+    assert check_output((0.0, 1.9e4, 0.0), (0, 0, 0, 1.0), chain.output_limit) is None
+    assert "not unit" in check_output((0, 0, 0), (0, 0, 0, 1 + 10 * OUTPUT_QUATERNION_TOL), 1.0)
+    assert "not unit" in check_output((0, 0, 0), (0, 0, 0, 0), 1.0)
+    assert "NaN/inf" in check_output((0, 0, 0), (0, 0, float("nan"), 1), 1.0)
 
 
 # --------------------------------------------------------------------------- scene files
@@ -339,6 +373,31 @@ ERRORS = [
     ("objects.bad name", {"kind": "body", "topic": "/x"}, "objects.bad name: expected an AMBF object name"),
     ("objects", {}, "scene.yaml: objects: expected a non-empty mapping"),
     ("objects", _DEL, "scene.yaml: missing key 'objects'"),
+    # range checks (issue 13): the toolkit's one coordinate limit, a bounded scale and tolerance
+    ("objects.drill.T_post", {"translation": [1e308, 0, 0]},
+     "scene.yaml: objects.drill.T_post.translation: translation 1e+308 m is beyond 10000 m"),
+    ("objects.drill.T_post", {"matrix": [[1, 0, 0, 1e308], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]},
+     "scene.yaml: objects.drill.T_post.matrix: translation 1e+308 m is beyond 10000 m"),
+    ("objects.drill.T_post", {"translation": [0, 0, 2e7], "units": "mm"},
+     "objects.drill.T_post.translation: translation 20000 m is beyond 10000 m"),
+    ("objects.fixed.pose", {"translation": [0, 2e4, 0]}, "objects.fixed.pose.translation: translation 20000 m"),
+    ("world.T_world_tracker", {"translation": [0, 0, -1e300]}, "world.T_world_tracker.translation: translation 1e+300"),
+    ("objects.drill.T_pre", {"matrix": [[1e4, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                             "transform_type": "affine"}, "objects.drill: T_pre: the affine map stretches lengths"),
+    ("world.scale", 1e308, "scene.yaml: world.scale: must be <= 1000"),
+    ("world.scale", 2000, "scene.yaml: world.scale: must be <= 1000"),
+    ("quaternion_tolerance", 1, "scene.yaml: quaternion_tolerance: must be <= 0.5"),
+    ("quaternion_tolerance", float("inf"), "quaternion_tolerance: expected a finite number"),
+    ("future_margin_s", 0, "scene.yaml: future_margin_s: must be > 0"),
+    ("future_margin_s", 1e9, "scene.yaml: future_margin_s: must be <= 3600"),
+    ("future_margin_s", "1 s", "future_margin_s: expected a number"),
+    # camera calibration → camera_info
+    ("objects.drill.calibration", "left.yaml", "objects.drill.calibration: only a camera has a calibration"),
+    ("objects.drill.camera_info_frame", "x", "objects.drill.camera_info_frame: only a camera has a camera_info frame"),
+    ("objects.cam.camera_info_frame", "cam_optical", "objects.cam.camera_info_frame: needs 'calibration'"),
+    ("objects.cam.calibration", "nope.yaml", "objects.cam.calibration: no such file 'nope.yaml'"),
+    ("objects.cam.calibration", "tip.yaml", "objects.cam.calibration: "),
+    ("objects.cam.calibration", 3, "objects.cam.calibration: expected a camera calibration YAML path"),
 ]
 
 
@@ -369,3 +428,38 @@ def test_yaml_syntax_and_shape_errors(tmp_path):
         load_scene(p)
     with pytest.raises(ConfigError, match="nothere.yaml"):
         load_scene(tmp_path / "nothere.yaml")
+
+
+def test_camera_calibration_keys(tmp_path):
+    """`calibration` is read with pipelines.io.read_camera_yaml; camera_info goes beside the command
+    (the command topic's folder) with the frame the scene names (default <tf_frame>_optical)."""
+    from pipelines.io import CameraModel, write_camera_yaml
+    K = np.array([[800.0, 0, 320], [0, 810.0, 240], [0, 0, 1]])
+    (tmp_path / "cal").mkdir()
+    write_camera_yaml(tmp_path / "cal" / "left.yaml", CameraModel(K=K, dist=[0.1, -0.2, 0, 0], width=640, height=480))
+    doc = {"tf": False, "objects": {
+        "left": {"kind": "camera", "topic": "/t", "calibration": "cal/left.yaml", "tf_frame": "scope"},
+        "other": {"kind": "camera", "topic": "/t", "calibration": str(tmp_path / "cal" / "left.yaml"),
+                  "command_topic": "/sim/cams/other/Command", "camera_info_frame": "other_optical_frame"},
+        "plain": {"kind": "camera", "topic": "/t"}}}
+    o = {x.name: x for x in load_scene(write_scene(tmp_path, doc)).objects}
+    np.testing.assert_array_equal(o["left"].camera_model.K, K)
+    assert o["left"].camera_model.distortion_model == "plumb_bob" and o["left"].camera_model.dist.size == 4
+    assert o["left"].camera_info_topic == "/ambf/env/cameras/left/camera_info"
+    assert o["left"].camera_info_frame == "scope_optical"
+    assert o["left"].sources["calibration"].endswith("left.yaml")
+    assert o["other"].camera_info_topic == "/sim/cams/other/camera_info"
+    assert o["other"].camera_info_frame == "other_optical_frame"
+    assert o["plain"].camera_model is None and o["plain"].camera_info_topic is None
+
+
+def test_shipped_scene_loads_with_both_cameras_calibrated():
+    from pathlib import Path
+    s = load_scene(Path(__file__).resolve().parents[1] / "launch_config" / "config" / "scene.yaml")
+    cams = {o.name: o for o in s.objects if o.kind == "camera"}
+    assert set(cams) == {"microscope_left", "microscope_right"}
+    assert all(c.camera_model is not None for c in cams.values())
+    # the right camera of the stereo pair: P[0, 3] = -fx · baseline (24 mm between the hand-eye frames)
+    right = cams["microscope_right"].camera_model
+    assert right.P[0, 3] == pytest.approx(-right.P[0, 0] * 0.024)
+    assert s.future_margin_s == 1.0

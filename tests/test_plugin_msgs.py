@@ -52,3 +52,22 @@ def test_cache_is_reused_and_keyed_by_the_msg_files(tmp_path):
     second = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True).stdout
     assert first == second and first.startswith("ambf_msgs-")
     assert len(list(tmp_path.iterdir())) == 1
+
+
+def test_a_stale_installed_copy_is_not_used(tmp_path):
+    """An importable ambf_msgs made by us from other .msg files (its AMBFPP_MSG_HASH differs) is
+    passed over for a freshly generated one; AMBF's own package (no hash file) would be used."""
+    from ambf_plugin import msgs as m
+    stale = tmp_path / "stale"
+    m.generate(stale)
+    (stale / "ambf_msgs" / m.HASH_FILE).write_text("0000000000000000\n")
+    code = ("import ambf_plugin.msgs as m; x = m.load(); import ambf_msgs; "
+            "print(ambf_msgs.__file__); print(x.ObjectState._md5sum)")
+    env = {"AMBFPP_CACHE": str(tmp_path / "cache"), "PATH": "/usr/bin:/bin", "PYTHONPATH": str(stale)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True,
+                         cwd=str(tmp_path)).stdout.split()
+    assert out[0].startswith(str(tmp_path / "cache")) and out[1] == AMBF_MD5["ObjectState"]
+    (stale / "ambf_msgs" / m.HASH_FILE).unlink()                  # now it looks like AMBF's own build
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True,
+                         cwd=str(tmp_path)).stdout.split()
+    assert out[0].startswith(str(stale))

@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ambf_plugin.replay import replay_files, replay_schedule
+from ambf_plugin.replay import load_replay, replay_files, replay_schedule
 from pipelines.errors import PluginError
 from pipelines.geometry import quat_to_matrix
-from pipelines.io import PoseTrajectory, write_tum
+from pipelines.errors import FileFormatError
+from pipelines.io import PoseTrajectory, read_tum, write_tum
+from pipelines.io import tum as tum_module
 from ros_support import Master
 from conftest import random_transform
 
@@ -140,6 +142,142 @@ def test_replay_without_master_says_so(tmp_path, monkeypatch):
         replay_files([tmp_path / "a.tum"], ["/a"])
 
 
+# --------------------------------------------------------------------------- loading (vectorised)
+def reference_read_tum(path, skip_invalid=False, keep_hidden=False):
+    """The one-line-at-a-time TUM reader that ``read_tum`` replaced (its code before it was
+    vectorised): the specification the vectorised reader must match, result and error alike."""
+    from pipelines.io.base import content_lines
+    times, poses, skipped = [], [], []
+    n_hidden, last, last_line = 0, None, None
+    for lineno, line in content_lines(path, "a TUM pose file (t tx ty tz qx qy qz qw)"):
+        fields = line.replace(",", " ").split()
+        try:
+            if len(fields) != 8:
+                raise FileFormatError(path, lineno, f"expected 8 columns ({' '.join(tum_module.TUM_COLUMNS)}), "
+                                                    f"got {len(fields)}")
+            if tum_module._hidden_stamp(fields):
+                n_hidden += 1
+                if keep_hidden:
+                    times.append(0.0)
+                    poses.append(np.eye(4))
+                continue
+            t, T = tum_module._parse_pose(path, lineno, fields)
+        except FileFormatError as e:
+            if not skip_invalid:
+                raise
+            skipped.append((lineno, str(e).split(": ", 1)[1]))
+            continue
+        if last is not None and not t > last:
+            raise FileFormatError(path, lineno, f"stamp {fields[0]} {'repeats' if t == last else 'is before'} the "
+                                  f"stamp {last!r} of line {last_line}: TUM poses must be in strictly increasing "
+                                  "time order (sort the file, or drop the repeated line)")
+        last, last_line = t, lineno
+        times.append(t)
+        poses.append(T)
+    if last is None:
+        raise FileFormatError(path, None, "no valid pose lines (expected 't tx ty tz qx qy qz qw'"
+                              + (f"; {n_hidden} hidden stamp-0 lines" if n_hidden else "") + ")")
+    return PoseTrajectory(np.array(times), np.array(poses).reshape(-1, 4, 4), skipped, n_hidden)
+
+
+def _fuzz_line(rng, t):
+    """One TUM line of a random kind (mostly valid), stamp ``t``."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    p = rng.normal(scale=0.3, size=3)
+    cols = [repr(float(t))] + [repr(float(v)) for v in (*p, *q)]
+    kind = rng.choice(30)
+    if kind == 0:
+        return "0 0 0 0 0 0 0 0"                                   # the bridge's hidden line
+    if kind == 1:
+        return "0 a b c d e f g"                                   # hidden: the other columns do not matter
+    if kind == 2:
+        return " ".join(cols[:7])                                  # 7 columns
+    if kind == 3:
+        return " ".join(cols + ["1"])                              # 9 columns
+    if kind == 4:
+        cols[rng.integers(8)] = "x1"
+    elif kind == 5:
+        cols[rng.integers(8)] = rng.choice(["nan", "inf", "-inf", "NaN"])
+    elif kind == 6:
+        cols[1 + rng.integers(3)] = "2e4"                          # beyond 1e4 m
+    elif kind == 7:
+        cols[4 + rng.integers(4)] = "0.9"                          # not a unit quaternion
+    elif kind == 8:
+        return ", ".join(cols)                                     # comma separated
+    elif kind == 9:
+        return "  # a comment " + " ".join(cols)
+    elif kind == 10:
+        return "   "
+    elif kind == 11:
+        cols[1] = "1_0e-4"                                         # Python's float takes underscores
+    elif kind == 12:
+        return "\t".join(cols) + "  "
+    elif kind == 13:
+        cols[0] = "-0"                                             # -0 is stamp 0: hidden
+    elif kind == 14:
+        return ",,,"
+    return " ".join(cols)
+
+
+def _outcome(fn, path, **kw):
+    try:
+        r = fn(path, **kw)
+    except FileFormatError as e:
+        return ("error", str(e))
+    return ("ok", r)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_vectorised_read_tum_matches_the_one_line_reader(tmp_path, seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 60))
+    t = 100.0 + np.cumsum(rng.uniform(0.001, 0.01, n))
+    if seed % 4 == 3:                                              # some files are out of order
+        i = int(rng.integers(n))
+        t[i] = t[max(i - 1, 0)] - rng.choice([0.0, 0.5])
+    clean = seed % 5 == 0                                          # and some are clean (the fast path)
+    lines = [" ".join(repr(float(v)) for v in (ti, 0.1, 0.2, 0.3, 0, 0, 0, 1)) if clean else _fuzz_line(rng, ti)
+             for ti in t]
+    path = tmp_path / "poses.tum"
+    path.write_text("# t tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
+    for kw in (dict(), dict(skip_invalid=True), dict(keep_hidden=True), dict(skip_invalid=True, keep_hidden=True)):
+        want, got = _outcome(reference_read_tum, path, **kw), _outcome(read_tum, path, **kw)
+        assert got[0] == want[0], (kw, want, got)
+        if want[0] == "error":
+            assert got[1] == want[1], kw
+            continue
+        w, g = want[1], got[1]
+        assert g.skipped == w.skipped and g.n_hidden == w.n_hidden, kw
+        np.testing.assert_array_equal(g.times, w.times)
+        np.testing.assert_allclose(g.T, w.T, rtol=0, atol=1e-15)
+
+
+def test_clean_files_take_the_fast_path(tmp_path, rng):
+    T = np.array([random_transform(rng) for _ in range(50)])
+    write_tum(tmp_path / "a.tum", 1.0 + 0.01 * np.arange(50), T)
+    stripped = [s.strip() for s in (tmp_path / "a.tum").read_text().splitlines()]
+    linenos = [k for k, s in enumerate(stripped, 1) if s and s[0] != "#"]
+    vals = tum_module._fast_values(stripped, linenos)
+    assert vals is not None and vals.shape == (50, 8)
+    np.testing.assert_allclose(read_tum(tmp_path / "a.tum").T, T, atol=1e-12)
+
+
+def test_load_replay_errors_name_file_and_line(tmp_path, rng):
+    T = np.array([random_transform(rng) for _ in range(5)])
+    write_tum(tmp_path / "a.tum", 1.0 + 0.01 * np.arange(5), T)
+    lines = (tmp_path / "a.tum").read_text().splitlines()
+    lines[3] = lines[3].replace(lines[3].split()[4], "0.5", 1)      # a quaternion that is not unit, line 4
+    (tmp_path / "b.tum").write_text("\n".join(lines) + "\n")
+    plan = load_replay([tmp_path / "a.tum"])
+    np.testing.assert_allclose(plan.t_xyz, T[:, :3, 3], atol=1e-15)
+    R = np.array([quat_to_matrix(q) for q in plan.q_xyzw])
+    np.testing.assert_allclose(R, T[:, :3, :3], atol=1e-12)
+    assert np.all(plan.q_xyzw[:, 3] >= 0)
+    with pytest.raises(FileFormatError, match=rf"b\.tum:4: quaternion_xyzw: not a unit quaternion"):
+        load_replay([tmp_path / "a.tum", tmp_path / "b.tum"])
+
+
 # --------------------------------------------------------------------------- over ROS
 def _write_with_hidden_lines(path, times, T, hidden_rows):
     """A TUM file whose ``hidden_rows`` are the bridge's all-zero lines."""
@@ -215,3 +353,23 @@ def test_cli_replay_loops_until_interrupted(tmp_path, rng, master):
     got = np.array([pose_matrix(m.pose) for _, m in read_recording(tmp_path / "rec.jsonl", PoseStamped)])
     assert len(got) == 2 * n + 5
     np.testing.assert_allclose(got, T[np.arange(2 * n + 5) % n], atol=1e-9)
+
+
+def test_the_fast_parser_accepts_exactly_what_float_accepts():
+    """_fast_values (numpy's loadtxt) on lines of digits, signs, '.', 'e': accepted exactly when every
+    token is a Python float, with the same values; otherwise None (the token-by-token path)."""
+    rng = np.random.default_rng(7)
+    alphabet = list("0123456789eE+-.")
+    tokens = ["+.5", "-.5e-3", "5e+0", ".", "+", "e", "1e5+", "0.0.0", "1.e5", "-00", "1e", "E1", "--", "1-2"]
+    tokens += ["".join(rng.choice(alphabet, size=int(rng.integers(1, 6)))) for _ in range(1500)]
+    for tok in tokens:
+        line = f"1.5 {tok} 0 0 0 0 0 1"
+        try:
+            want = np.array([float(v) for v in line.split()])
+        except ValueError:
+            want = None
+        got = tum_module._fast_values([line], [1])
+        if want is None:
+            assert got is None, tok
+        else:
+            assert got is not None and np.array_equal(got[0], want), tok

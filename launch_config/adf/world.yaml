@@ -5,9 +5,14 @@
 # the tracked microscope marker through the hand-eye calibration; they have no `parent`, because AMBF
 # applies a commanded camera pose in the parent's frame. Their initial pose here is only where they
 # start. AMBF camera axes: x points back (away from `look at`), y to the image right, z up.
-# `ambfpp plugin camera-adf left.yaml --name microscope_left` writes a block whose field of view and
-# resolution match a calibrated camera; paste its values over the ones below.
+# `ambfpp plugin camera-adf left.yaml --into launch_config/adf/world.yaml` rewrites the block of the
+# camera named by the YAML's `camera_name` with the calibrated field of view and resolution, in place
+# (the rest of this file, comments included, is kept); a stereo YAML updates both cameras.
 namespace: /ambf/env/
+# Required: AMBF (afWorld::createFromAttribs, afFramework.cpp ~5670-5694) segfaults on a world with
+# neither `environment:` nor `enclosure:`, and `enclosure:` alone crashes headless. An empty
+# multibody loads in both modes (path relative to this file's folder).
+environment: empty_environment.yaml
 max iterations: 50
 gravity: {x: 0.0, y: 0.0, z: -9.81}
 lights: [light_top]

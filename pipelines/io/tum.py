@@ -12,13 +12,15 @@ or repeated stamp is an error naming the line (interpolation and pairing by time
 """
 
 import io as _io
+import warnings
 from dataclasses import dataclass, field
+from itertools import chain
 
 import numpy as np
 
 from .. import geometry
 from ..errors import FileFormatError, GeometryError
-from .base import MAX_ABS_COORDINATE_M, atomic_write, check_coordinates, content_lines, parse_float
+from .base import MAX_ABS_COORDINATE_M, atomic_write, check_coordinates, parse_float, read_lines
 
 TUM_COLUMNS = ("t", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 #: the stamp of a sample whose tool was not visible
@@ -74,6 +76,27 @@ def _hidden_stamp(fields):
         return False
 
 
+#: content made of only these characters is parsed by numpy's loadtxt (C): for such tokens it accepts
+#: exactly what Python's ``float`` accepts and gives the same (correctly rounded) values; anything
+#: else (underscores, inf/nan, other whitespace) goes through ``float`` token by token
+_FAST_CHARS = b"0123456789eE+-. \t\n,"
+
+
+def _fast_values(stripped, linenos):
+    """(n, 8) float64 of the content lines when every one is 8 plain decimal numbers, else None."""
+    content = "\n".join([stripped[k - 1] for k in linenos])
+    try:
+        if not linenos or content.encode("ascii").translate(None, _FAST_CHARS):
+            return None                            # some other character: the token-by-token path
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            vals = np.loadtxt(_io.StringIO(content.replace(",", " ") if "," in content else content),
+                              dtype=np.float64, comments=None, ndmin=2)
+    except (UnicodeEncodeError, ValueError):
+        return None
+    return vals if vals.shape == (len(linenos), 8) else None
+
+
 def read_tum(path, skip_invalid=False, keep_hidden=False):
     """Read a TUM pose file into a :class:`PoseTrajectory` (format and stamp-0 rule in the
     module docstring).
@@ -85,37 +108,90 @@ def read_tum(path, skip_invalid=False, keep_hidden=False):
     pose) instead of leaving them out. Stamps of visible poses that do not increase strictly
     raise FileFormatError at the first offending line in both modes. The result must hold at
     least one visible pose.
+
+    Vectorised (100 000 lines in well under a second): all lines are parsed at once (numpy's
+    ``loadtxt`` when every line is 8 plain decimal numbers, else Python's ``float`` token by
+    token), the finite / coordinate / unit-quaternion checks and the quaternion → matrix
+    conversion run on all lines together, and only the lines these batch checks flag are re-read
+    one by one (:func:`_parse_pose`), so each error is the one that line alone gives, with the
+    same message.
     """
-    times, poses, skipped = [], [], []
-    n_hidden, last, last_line = 0, None, None
-    for lineno, line in content_lines(path, "a TUM pose file (t tx ty tz qx qy qz qw)"):
-        fields = line.replace(",", " ").split()
+    # content_lines' rule (stripped, non-empty, not '#'), in one pass
+    stripped = [s.strip() for s in read_lines(path, "a TUM pose file (t tx ty tz qx qy qz qw)")]
+    linenos = [k for k, s in enumerate(stripped, 1) if s and s[0] != "#"]
+    n = len(linenos)
+
+    def fields(i):
+        """The columns of content line i, as the one-line reader splits them."""
+        return stripped[linenos[i] - 1].replace(",", " ").split()
+
+    errors = {}                                    # row index -> FileFormatError of that line
+    vals = _fast_values(stripped, linenos)
+    if vals is not None:                           # every line: 8 plain decimal numbers
+        count_ok = parsed = np.ones(n, dtype=bool)
+    else:
+        rows = [fields(i) for i in range(n)]
+        count_ok = np.fromiter((len(r) == 8 for r in rows), dtype=bool, count=n)
+        for i in np.flatnonzero(~count_ok):
+            errors[int(i)] = FileFormatError(path, linenos[i], f"expected 8 columns ({' '.join(TUM_COLUMNS)}), "
+                                                               f"got {len(rows[i])}")
+        idx8 = np.flatnonzero(count_ok)
+        vals = np.full((n, 8), np.nan)
+        parsed = count_ok.copy()
         try:
-            if len(fields) != 8:
-                raise FileFormatError(path, lineno, f"expected 8 columns ({' '.join(TUM_COLUMNS)}), got {len(fields)}")
-            if _hidden_stamp(fields):
-                n_hidden += 1
-                if keep_hidden:
-                    times.append(HIDDEN_STAMP)
-                    poses.append(np.eye(4))
-                continue
-            t, T = _parse_pose(path, lineno, fields)
+            vals[idx8] = np.array(list(map(float, chain.from_iterable(rows[i] for i in idx8))),
+                                  dtype=np.float64).reshape(-1, 8)
+        except ValueError:                         # some token is no number: find the rows
+            for i in idx8:
+                try:
+                    vals[i] = list(map(float, rows[i]))
+                except ValueError:
+                    parsed[i] = False
+    hidden = parsed & (vals[:, 0] == HIDDEN_STAMP)
+    for i in np.flatnonzero(count_ok & ~parsed):   # the stamp-0 rule wins over bad pose columns
+        if _hidden_stamp(fields(i)):
+            hidden[i] = True
+    with np.errstate(invalid="ignore"):
+        norm = np.linalg.norm(vals[:, 4:8], axis=-1)
+        suspect = (~np.all(np.isfinite(vals), axis=1)
+                   | (np.abs(vals[:, 1:4]).max(axis=1) > MAX_ABS_COORDINATE_M)
+                   | ~(np.abs(norm - 1.0) <= geometry.QUATERNION_TOL * (1 - 1e-9)))
+    for i in np.flatnonzero(count_ok & ~hidden & (suspect | ~parsed)):
+        try:                                       # the exact one-line checks decide, and word the error
+            _parse_pose(path, linenos[i], fields(i))
         except FileFormatError as e:
-            if not skip_invalid:
-                raise
-            skipped.append((lineno, str(e).split(": ", 1)[1]))
-            continue
-        if last is not None and not t > last:
-            raise FileFormatError(path, lineno, f"stamp {fields[0]} {'repeats' if t == last else 'is before'} the "
-                                  f"stamp {last!r} of line {last_line}: TUM poses must be in strictly increasing "
-                                  "time order (sort the file, or drop the repeated line)")
-        last, last_line = t, lineno
-        times.append(t)
-        poses.append(T)
-    if last is None:
+            errors[int(i)] = e
+    valid = count_ok & ~hidden
+    valid[list(errors)] = False
+    vi = np.flatnonzero(valid)
+    tv = vals[vi, 0]
+    back = np.flatnonzero(~(tv[1:] > tv[:-1]))
+    order_row = int(vi[back[0] + 1]) if back.size else None
+    first_error = min(errors) if errors else None
+    if not skip_invalid and first_error is not None and (order_row is None or first_error < order_row):
+        raise errors[first_error]
+    if order_row is not None:
+        j = int(vi[back[0]])
+        t, last = float(vals[order_row, 0]), float(vals[j, 0])
+        raise FileFormatError(path, linenos[order_row], f"stamp {fields(order_row)[0]} "
+                              f"{'repeats' if t == last else 'is before'} the stamp {last!r} of line {linenos[j]}: "
+                              "TUM poses must be in strictly increasing time order (sort the file, or drop the "
+                              "repeated line)")
+    n_hidden = int(hidden.sum())
+    if not vi.size:
         raise FileFormatError(path, None, "no valid pose lines (expected 't tx ty tz qx qy qz qw'"
                               + (f"; {n_hidden} hidden stamp-0 lines" if n_hidden else "") + ")")
-    return PoseTrajectory(np.array(times), np.array(poses).reshape(-1, 4, 4), skipped, n_hidden)
+    skipped = [(linenos[i], str(errors[i]).split(": ", 1)[1]) for i in sorted(errors)]
+    keep = valid | hidden if keep_hidden else valid
+    times = np.where(hidden[keep], HIDDEN_STAMP, vals[keep, 0])
+    poses = np.zeros((int(keep.sum()), 4, 4))
+    poses[:, 3, 3] = 1.0
+    poses[~valid[keep], :3, :3] = np.eye(3)
+    # geometry.pose_to_transform without make_transform's re-orthonormalisation (an SVD per pose):
+    # quat_to_matrix's rotations (scipy, from checked unit quaternions) are orthonormal to 1e-15
+    poses[valid[keep], :3, :3] = geometry.quat_to_matrix(vals[vi, 4:8])
+    poses[valid[keep], :3, 3] = vals[vi, 1:4]
+    return PoseTrajectory(times, poses, skipped, n_hidden)
 
 
 def check_stamps(path, times, what="pose"):
