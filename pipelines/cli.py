@@ -11,13 +11,19 @@ from . import __version__
 from .errors import AmbfppError
 
 
+#: largest |number| any option takes: far beyond every physical quantity the commands use (a Unix
+#: time in seconds is 1.7e9), small enough that squares and sums of it never overflow
+MAX_OPTION_MAGNITUDE = 1e12
+
+
 def _number(text, test, expected):
     try:
         value = float(text)
     except ValueError:
         value = float("nan")
-    if not (math.isfinite(value) and test(value)):
-        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    if not (math.isfinite(value) and abs(value) <= MAX_OPTION_MAGNITUDE and test(value)):
+        raise argparse.ArgumentTypeError(f"expected {expected}" + ("" if "[" in expected or "(" in expected else
+                                         f" (|x| ≤ {MAX_OPTION_MAGNITUDE:g})") + f", got {text!r}")
     return value
 
 
@@ -34,6 +40,67 @@ def _positive(text):
 def _non_negative(text):
     """argparse type: a finite number >= 0."""
     return _number(text, lambda v: v >= 0, "a finite number >= 0")
+
+
+def _bounded(low, high, low_open=True):
+    """argparse type: a finite number in (low, high] (``low_open``) or [low, high]."""
+    op = "(" if low_open else "["
+    return lambda text: _number(text, lambda v: (v > low if low_open else v >= low) and v <= high,
+                                f"a number in {op}{low:g}, {high:g}]")
+
+
+def _int_in(low, high):
+    """argparse type: an integer in [low, high]."""
+    def parse(text):
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"expected an integer in {low}…{high}, got {text!r}")
+        return value
+    return parse
+
+
+def _plain_name(text):
+    """argparse type: a plain name (letters, digits, '_', '.', '-'): it becomes a file or folder name."""
+    from .io import is_plain_name
+    if not is_plain_name(text):
+        raise argparse.ArgumentTypeError(f"expected a plain name (letters, digits, '_', '.', '-'; not a path), "
+                                         f"got {text!r}")
+    return text
+
+
+#: seeds of numpy's generators
+_seed = _int_in(0, 2 ** 32 - 1)
+#: a coordinate in metres, within the toolkit's one limit (pipelines.geometry.MAX_ABS_COORDINATE_M)
+_coordinate = _bounded(-1e4, 1e4, low_open=False)
+
+#: argument dests that name what a command writes (files or folders), with their flag for messages
+OUTPUT_DESTS = {"output": "-o/--output", "z_output": "--z-output", "index": "--index", "plot": "--plot",
+                "out": "--out"}
+
+
+def _paths(value):
+    return [v for v in (value if isinstance(value, list) else [value]) if isinstance(v, str) and v]
+
+
+def check_output_paths(args) -> None:
+    """Refuse, before anything runs, an output path that is also an input (it would be
+    overwritten), the same path given to two outputs, and an output folder that is an input
+    folder. Inputs are the other path-like arguments that exist. Raises AmbfppError."""
+    outs = [(OUTPUT_DESTS[d], v, Path(v).resolve()) for d in OUTPUT_DESTS for v in _paths(getattr(args, d, None))]
+    ins = [(v, Path(v).resolve()) for d, val in vars(args).items() if d not in OUTPUT_DESTS and d != "func"
+           for v in _paths(val) if Path(v).exists()]
+    seen = {}
+    for flag, v, r in outs:
+        if r in seen:
+            raise AmbfppError(f"{flag} {v}: the same path as {seen[r]}; give each output its own path")
+        seen[r] = flag
+        for q, qr in ins:
+            if qr == r:
+                raise AmbfppError(f"{flag} {v}: is also an input ({q}), which the output would overwrite or mix "
+                                  "with; choose another output path")
 
 
 def _register_points(args):
@@ -285,7 +352,7 @@ def build_parser():
     ev.add_argument("--metric", choices=list(METRICS), default="rmse",
                     help="per-group figure: rmse (mm), mean distance (mm) or mse (mm²); default rmse")
     ev.add_argument("--cv", action="store_true", help="also leave-one-group-out cross-validation")
-    ev.add_argument("--min-group-points", type=int, default=3, help="smallest group accepted (default: 3)")
+    ev.add_argument("--min-group-points", type=_int_in(1, 10 ** 6), default=3, help="smallest group accepted (default: 3)")
     ev.add_argument("--out", required=True, help="folder for stats.md, stats.json, per_group.csv and plots")
     ev.set_defaults(func=_register_evaluate)
 
@@ -295,7 +362,7 @@ def build_parser():
     ph.add_argument("--mesh-units", choices=["m", "mm"], default="m", help="units of the mesh file (default m)")
     ph.add_argument("--landmarks", help="paired-point CSV: src = mesh, dst = tracker (a start; default: "
                     "multi-start search over rotations)")
-    ph.add_argument("--n-starts", type=int, default=64, help="rotations tried without landmarks (default 64)")
+    ph.add_argument("--n-starts", type=_int_in(1, 10000), default=64, help="rotations tried without landmarks (default 64)")
     ph.add_argument("--inlier-threshold-mm", type=_positive, default=1.0, help="inlier distance (default 1 mm)")
     ph.add_argument("--tip-radius-mm", type=_non_negative, default=0.0, help="ball-tip radius of the pointer (default 0)")
     ph.add_argument("-o", "--output", required=True, help="transform YAML T_tracker_phantom to write")
@@ -319,12 +386,12 @@ def build_parser():
     piv.add_argument("--method", choices=["robust", "algebraic", "sphere", "ransac"], default="robust",
                      help="robust (default: outliers beyond k·σ̂, the noise σ̂ estimated from the poses), algebraic "
                           "(least squares), sphere, ransac (fixed threshold)")
-    piv.add_argument("--threshold-mm", type=_positive, default=None,
+    piv.add_argument("--threshold-mm", type=_bounded(0, 1000), default=None,
                      help="fixed inlier distance, mm: overrides the robust method's k·σ̂; RANSAC's (default 4 mm)")
-    piv.add_argument("--inlier-quantile", type=_finite, default=0.975,
+    piv.add_argument("--inlier-quantile", type=_bounded(0, 0.999999), default=0.975,
                      help="robust: χ²₃ probability that sets k (default 0.975, k = 3.06: 2.5 %% of clean poses fall "
                           "out)")
-    piv.add_argument("--seed", type=int, default=0, help="seed of the robust / RANSAC minimal samples (default 0)")
+    piv.add_argument("--seed", type=_seed, default=0, help="seed of the robust / RANSAC minimal samples (default 0)")
     piv.add_argument("--tool-frame", default="tool", help="name of the tool frame (default: tool)")
     piv.add_argument("-o", "--output", required=True, help="transform YAML T_tool_tip to write")
     piv.set_defaults(func=_calibrate_pivot)
@@ -350,7 +417,7 @@ def build_parser():
     he.add_argument("--tolerance-s", type=_positive, default=0.005, help="largest stamp difference of a pair (default 5 ms)")
     he.add_argument("--invert-eye", action="store_true", help="EYE holds T_target_cam (invert it)")
     he.add_argument("--invert-hand", action="store_true", help="HAND holds T_hand_base (invert it)")
-    he.add_argument("--seed", type=int, default=0, help="seed of ml's random subset starts (default 0)")
+    he.add_argument("--seed", type=_seed, default=0, help="seed of ml's random subset starts (default 0)")
     he.add_argument("--parent", default="hand", help="frame names written for X (default hand → cam)")
     he.add_argument("--child", default="cam")
     he.add_argument("--z-parent", default="base", help="frame names written for Z (default base → target)")
@@ -374,13 +441,13 @@ def build_parser():
         p.add_argument("--optimize-target", action="store_true", help="also optimise the board geometry "
                        "(cv2.calibrateCameraRO)")
         p.add_argument("--reject-k", type=_positive, help="reject views whose RMS exceeds K × the median, recalibrate")
-        p.add_argument("--step", type=int, default=1, help="use every STEP-th image or message (default 1)")
+        p.add_argument("--step", type=_int_in(1, 10 ** 9), default=1, help="use every STEP-th image or message (default 1)")
         p.add_argument("--out", required=True, help="output folder (YAMLs, report, overlays)")
 
     cam = csub.add_parser("camera", help="mono camera calibration from board images")
     cam.add_argument("images", help="folder of images, or a .bag with --topic")
     cam.add_argument("--topic", help="image topic when IMAGES is a bag")
-    cam.add_argument("--name", default="camera", help="camera_name in the YAML (default: camera)")
+    cam.add_argument("--name", type=_plain_name, default="camera", help="camera_name in the YAML (default: camera)")
     camera_options(cam)
     cam.set_defaults(func=_calibrate_camera)
 
@@ -390,17 +457,19 @@ def build_parser():
     st.add_argument("--right-topic", help="right image topic (bag)")
     st.add_argument("--max-dt", type=_positive, default=0.005, help="bag pairs: largest stamp difference (default 5 ms)")
     st.add_argument("--refine-intrinsics", action="store_true", help="refine the intrinsics in stereoCalibrate")
-    st.add_argument("--alpha", type=_finite, default=-1.0, help="stereoRectify alpha (default -1, OpenCV's)")
+    st.add_argument("--alpha", type=_bounded(-1, 1, low_open=False), default=-1.0,
+                    help="stereoRectify alpha: 0 (only valid pixels) … 1 (all source pixels), or -1 (default, OpenCV's)")
     camera_options(st)
     st.set_defaults(func=_calibrate_stereo)
 
     asub = _group(sub, "analyze", "error analysis of calibrated chains")
     ch = asub.add_parser("chain", help="first-order and Monte-Carlo uncertainty of a transform chain")
     ch.add_argument("chain", help="chain YAML (links: transform YAML files or inline matrices, with σ)")
-    ch.add_argument("--target", type=_finite, nargs=3, metavar=("X", "Y", "Z"),
+    ch.add_argument("--target", type=_coordinate, nargs=3, metavar=("X", "Y", "Z"),
                     help="target point in the last frame, metres (default: the chain file's)")
-    ch.add_argument("--samples", type=int, default=5000, help="Monte-Carlo samples (default 5000)")
-    ch.add_argument("--seed", type=int, default=0)
+    ch.add_argument("--samples", type=_int_in(0, 10 ** 6), default=5000,
+                    help="Monte-Carlo samples, 0 (none) or 2…1000000 (default 5000)")
+    ch.add_argument("--seed", type=_seed, default=0)
     ch.add_argument("--out", help="folder for chain_report.md, chain_shares.png, chain_analysis.json")
     ch.set_defaults(func=_analyze_chain)
 
@@ -420,7 +489,7 @@ def build_parser():
     rp.add_argument("--target", required=True, help="transform YAML of the board in the tracker frame")
     rp.add_argument("--poses", required=True, help="TUM of the camera marker's poses at the frame times (sync pair)")
     rp.add_argument("--frames", required=True, help="CSV with file,frame_time (as video deinterlace writes)")
-    rp.add_argument("--overlays", type=int, default=6, help="overlay images to write (default 6)")
+    rp.add_argument("--overlays", type=_int_in(0, 10 ** 6), default=6, help="overlay images to write (default 6)")
     rp.add_argument("--out", required=True, help="report folder")
     rp.set_defaults(func=_analyze_reprojection)
 
@@ -428,8 +497,8 @@ def build_parser():
     se = ssub.add_parser("estimate", help="time offset by cross-correlating angular speeds")
     se.add_argument("tracker", help="TUM file of the tracker's poses")
     se.add_argument("video", help="TUM file of the video-derived poses (target pose per frame, by PnP)")
-    se.add_argument("--max-offset-s", type=_positive, default=0.5, help="lag window ± (default 0.5 s)")
-    se.add_argument("--min-overlap-s", type=_positive, default=5.0,
+    se.add_argument("--max-offset-s", type=_bounded(0, 3600), default=0.5, help="lag window ± (default 0.5 s)")
+    se.add_argument("--min-overlap-s", type=_bounded(0, 10 ** 7), default=5.0,
                     help="shortest overlap of the two streams a lag may rest on (default 5 s)")
     se.add_argument("--plot", help="PNG of the correlation and the aligned speeds")
     se.add_argument("-o", "--output", help="YAML with offset_s (and its 1σ, peak correlation) to write")
@@ -489,7 +558,7 @@ def build_parser():
     rn.add_argument("--backend", choices=["pyrender", "raycast"], default="pyrender",
                     help="pyrender on OSMesa (default) or open3d raycasting (no GL)")
     rn.add_argument("--camera", help="camera key (default: all)")
-    rn.add_argument("--overlays", type=int, default=0, help="write N overlay PNGs (mask contours on the frame)")
+    rn.add_argument("--overlays", type=_int_in(0, 10 ** 6), default=0, help="write N overlay PNGs (mask contours on the frame)")
     rn.set_defaults(func=_render)
 
     pk = sub.add_parser("package", help="render labels for a session and write one HDF5 training set")
@@ -497,7 +566,7 @@ def build_parser():
     pk.add_argument("-o", "--output", required=True, help="HDF5 file to write (train.h5)")
     pk.add_argument("--compression", choices=["gzip", "lzf", "blosc-lz4", "zstd", "none"], default="gzip",
                     help="gzip (default, any HDF5 reader), lzf, blosc-lz4 / zstd (readers need hdf5plugin), none")
-    pk.add_argument("--shard-frames", type=int, help="write shards of N frames plus a virtual-dataset master")
+    pk.add_argument("--shard-frames", type=_int_in(1, 10 ** 9), help="write shards of N frames plus a virtual-dataset master")
     pk.add_argument("--resume", action="store_true", help="continue an interrupted run")
     pk.add_argument("--backend", choices=["pyrender", "raycast"], default="pyrender", help="label renderer")
     pk.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -514,13 +583,27 @@ def build_parser():
     db.add_argument("path")
     db.add_argument("--out", required=True, help="BOP dataset folder")
     db.add_argument("--camera", help="camera key (default: all)")
-    db.add_argument("--split", default="train", help="split name (default train)")
+    db.add_argument("--split", type=_plain_name, default="train", help="split name (default train)")
     db.add_argument("--format", choices=["png", "jpg"], default="png", help="rgb image format")
-    db.add_argument("--depth-scale", type=_positive, default=0.1, help="mm per depth PNG unit (default 0.1)")
+    db.add_argument("--depth-scale", type=_bounded(0, 1e6), default=0.1, help="mm per depth PNG unit (default 0.1)")
     db.set_defaults(func=_dataset_export_bop)
 
     _add_extensions(sub)
     return p
+
+
+def _naming_inputs(e, args):
+    """The message of ``e``, led by the command's input files when it names none of them (an
+    algorithm's error, e.g. collinear points or too few poses, says what is wrong, not where)."""
+    from .errors import FileFormatError
+    text = str(e)
+    if isinstance(e, FileFormatError):
+        return text
+    ins = list(dict.fromkeys(v for d, val in vars(args).items() if d not in OUTPUT_DESTS and d != "func"
+                             for v in _paths(val) if Path(v).is_file() or Path(v).is_dir()))
+    if not ins or any(v in text or str(Path(v).resolve()) in text for v in ins):
+        return text
+    return f"{', '.join(ins)}: {text}"
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -531,9 +614,14 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     warnings.showwarning = _show_warning
     try:
-        rc = args.func(args)
+        check_output_paths(args)
     except AmbfppError as e:
         print(f"ambfpp: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        rc = args.func(args)
+    except AmbfppError as e:
+        print(f"ambfpp: error: {_naming_inputs(e, args)}", file=sys.stderr)
         return 2
     except OSError as e:
         print(f"ambfpp: error: {e.filename or ''}: {e.strerror or e}", file=sys.stderr)

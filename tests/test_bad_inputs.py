@@ -118,9 +118,9 @@ CASES = [
     ("hand-eye-repeated-stamp", {"h.tum": pivot_rows(), "e.tum": repeat_stamp(pivot_rows(), 7)},
      ["calibrate", "hand-eye", "h.tum", "e.tum", "-o", "OUT"], "e.tum"),
     ("sync-pair-unsorted-frames", {"t.tum": pivot_rows(), "f.csv": "frame_index,frame_time\n0,1.05\n1,1.02\n2,1.08\n"},
-     ["sync", "pair", "t.tum", "f.csv", "--offset-s", "0", "-o", "OUT", "--index", "OUT"], "f.csv"),
+     ["sync", "pair", "t.tum", "f.csv", "--offset-s", "0", "-o", "OUT", "--index", "OUT2"], "f.csv"),
     ("sync-pair-nan-offset", {"t.tum": pivot_rows(), "f.csv": "frame_index,frame_time\n0,1.05\n"},
-     ["sync", "pair", "t.tum", "f.csv", "--offset-s", "nan", "-o", "OUT", "--index", "OUT"], "--offset-s"),
+     ["sync", "pair", "t.tum", "f.csv", "--offset-s", "nan", "-o", "OUT", "--index", "OUT2"], "--offset-s"),
     ("bag-export-not-a-bag", {"b.bag": b"#ROSBAG V2.0\n" + bytes(range(256)) * 8},
      ["bag", "export", "b.bag", "--out", "OUT"], "b.bag"),
     ("bag-export-db3-alone", {"b.db3": b"SQLite format 3\x00" + bytes(100)},
@@ -139,6 +139,28 @@ CASES = [
                                                    "objects:\n  drill: {id: 1, marker: d.tum, mesh: m.ply, "
                                                    "marker_to_object: M.yaml, keypoints: [0, 0, 0.1]}\n"},
      ["session", "build", "spec.yaml", "--out", "OUT"], "keypoints"),
+    # outputs that are inputs, or each other; out-of-range options (by their flag); errors of an
+    # algorithm (degenerate geometry, too few poses) led by the input file they come from
+    ("points-output-is-input", {"p.csv": pairs_with("0.1")}, ["register", "points", "p.csv", "-o", "p.csv"],
+     "is also an input"),
+    ("hand-eye-z-output-is-output", {"h.tum": pivot_rows(), "e.tum": pivot_rows()},
+     ["calibrate", "hand-eye", "h.tum", "e.tum", "--model", "axzb", "-o", "OUT", "--z-output", "OUT"], "the same path"),
+    ("deinterlace-out-is-source", {"v/a.png": b""}, ["video", "deinterlace", "v", "--out", "v"], "is also an input"),
+    ("pivot-seed-negative", {"t.tum": pivot_rows()}, ["calibrate", "pivot", "t.tum", "--seed", "-1", "-o", "OUT"],
+     "--seed"),
+    ("chain-samples-huge", {"c.yaml": "units: m\n"}, ["analyze", "chain", "c.yaml", "--samples", "1000000000000"],
+     "--samples"),
+    ("chain-target-1e300", {"c.yaml": "units: m\n"}, ["analyze", "chain", "c.yaml", "--target", "1e300", "0", "0"],
+     "--target"),
+    ("phantom-n-starts-zero", {"p.csv": "x,y,z\n0,0,0\n", "m.ply": "x"},
+     ["register", "phantom", "p.csv", "m.ply", "--n-starts", "0", "-o", "OUT"], "--n-starts"),
+    ("export-bop-split-is-a-path", {"d.h5": only_schema_h5},
+     ["dataset", "export-bop", "d.h5", "--split", "../escape", "--out", "OUT"], "--split"),
+    ("camera-name-is-a-path", {"imgs/a.png": b""}, ["calibrate", "camera", "imgs", "--board", "b.yaml", "--name",
+                                                     "/abs/cam", "--out", "OUT"], "--name"),
+    ("pivot-too-few-poses", {"t.tum": pivot_rows(3)}, ["calibrate", "pivot", "t.tum", "-o", "OUT"], "t.tum: "),
+    ("points-collinear-names-the-file", {"p.csv": collinear_pairs()},
+     ["register", "points", "p.csv", "--method", "rigid", "-o", "OUT"], "p.csv: rigid"),
     ("package-unsorted-pose-tum", {"s/session.yaml": toy_session(_swap_poses)},
      ["package", "s/session.yaml", "-o", "OUT", "--backend", "raycast", "--no-progress"], "left_phantom.tum"),
     ("package-nan-frame-time", {"s/session.yaml": toy_session(
@@ -173,7 +195,8 @@ def test_bad_input_gives_one_line_exit_2_and_no_output(tmp_path, case):
     _, files, argv, expected = case
     _materialise(tmp_path, files)
     out = tmp_path / "out_result"
-    args = [str(out) if a == "OUT" else (str(tmp_path / a) if (tmp_path / a).exists() or a in files else a)
+    outs = {"OUT": str(out), "OUT2": str(tmp_path / "out_result2")}
+    args = [outs[a] if a in outs else (str(tmp_path / a) if (tmp_path / a).exists() or a in files else a)
             for a in argv]
     p = run(*args, ok=False)
     assert p.returncode == 2, (p.returncode, p.stdout[-500:], p.stderr[-2000:])

@@ -195,7 +195,7 @@ def _stage_hand_eye(run, ses, work, gt, frames_csv):
         off = yaml.safe_load((work / "handeye" / "offset.yaml").read_text())
         st.rows.append(("tracker–video offset", f"{off['offset_s'] * 1e3:+.2f} ms",
                         f"{(off['offset_s'] - gt['offset_s']) * 1e3:+.3f} ms",
-                        _fmt(off["offset_std_s"] * 1e3, ".3f") + " ms" if np.isfinite(off["offset_std_s"])
+                        _fmt(off["offset_std_s"] * 1e3, ".3f") + " ms" if off["offset_std_s"] is not None
                         else "— (too short for block estimates)", ""))
         st.images.append(os.path.relpath(work / "handeye" / "offset.png", run.out))
         hand = work / "handeye" / "T_tracker_microscope_marker.tum"
