@@ -463,7 +463,8 @@ def camera_adf_files(camera_yaml, out_path=None, name=None, near=None, far=None,
         atomic_write(out_path, text)
         lines.append(f"wrote {out_path}")
     if into is not None:
-        from pipelines.io import read_text
+        from pipelines.io import load_yaml, read_text
+        load_yaml(into, "an AMBF ADF (YAML)")          # binary, nested, duplicate keys, alias bombs: one line
         updated = update_adf_text(read_text(into, "an AMBF ADF (YAML)"), adfs, where=str(into),
                                   set_pose=pose is not None, set_clipping=near is not None or far is not None,
                                   set_parent=parent is not None)

@@ -26,6 +26,10 @@ PROGRESS_EVERY_S = 5.0
 #: fusionTrack's 335 Hz, so a subscriber that stalls briefly loses nothing and a dead one does not
 #: block the replay (queue_size=None would publish synchronously and block on it)
 QUEUE_SIZE = 500
+#: longest wait (wall seconds, after the rate) between two consecutive poses that load_replay
+#: accepts by default: a longer gap is most often a broken stamp (a 1e6 s jump would replay for
+#: 11 days); ``max_gap_s=None`` (CLI ``--max-gap inf``) accepts any
+MAX_GAP_S = 5.0
 
 
 @dataclass
@@ -154,31 +158,88 @@ def _rigid_to_pose(T):
     return T[:, :3, 3].copy(), np.where(q[:, 3:4] < 0, -q, q)
 
 
-def load_replay(tum_paths, hide=None) -> ReplayPlan:
+def _line_of(path, sample):
+    """Line number (1-based) of the ``sample``-th pose line of a TUM file read strictly with
+    ``keep_hidden=True`` (one sample per content line, read_tum's rule)."""
+    from pipelines.io.base import content_lines
+    rows = content_lines(path, "a TUM file")
+    return rows[sample][0] if 0 <= sample < len(rows) else None
+
+
+def _check_gaps(tum_paths, trajectories, schedule, rate, max_gap_s):
+    """FileFormatError (file, line) at the first pose that would be published more than
+    ``max_gap_s`` wall seconds after the one before it (recorded gap / rate)."""
+    from pipelines.errors import FileFormatError
+    if max_gap_s is None or not np.isfinite(max_gap_s):
+        return
+    hint = f"replay refuses waits over {max_gap_s:g} s (--max-gap S allows longer ones, --max-gap inf any)"
+    for path, traj in zip(tum_paths, trajectories):      # within one file: name both lines
+        t = np.asarray(traj.times, dtype=np.float64)
+        vis = np.flatnonzero(t != 0.0)
+        far = np.flatnonzero(np.diff(t[vis]) / rate > max_gap_s)
+        if far.size:
+            j = far[0]
+            a, b = vis[j], vis[j + 1]
+            raise FileFormatError(path, _line_of(path, b), f"stamp {t[b]:.6f} s comes {t[b] - t[a]:.6g} s after the "
+                                  f"previous pose (line {_line_of(path, a)}): the replay would wait "
+                                  f"{(t[b] - t[a]) / rate:.6g} s; {hint}")
+    far = np.flatnonzero(np.diff(schedule.offset_s) / rate > max_gap_s)
+    if far.size:                                          # between files: no file has poses in the gap
+        k = far[0]
+        gap = schedule.offset_s[k + 1] - schedule.offset_s[k]
+        a, b = tum_paths[schedule.stream[k]], tum_paths[schedule.stream[k + 1]]
+        raise FileFormatError(b, None, f"its poses continue {gap:.6g} s after the last pose before them (in {a}): "
+                              f"the replay would wait {gap / rate:.6g} s with nothing to publish; {hint}")
+
+
+def load_replay(tum_paths, hide=None, rate=1.0, max_gap_s=MAX_GAP_S) -> ReplayPlan:
     """Read TUM pose files and build what :func:`replay_files` publishes (no ROS).
 
     tum_paths: TUM files (``t tx ty tz qx qy qz qw``: s, m, xyzw; stamp-0 lines are hidden samples),
     read with :func:`pipelines.io.read_tum` (``keep_hidden=True``): every check and error message
     (file and line) is that reader's. hide: (start_s, end_s) intervals as in :func:`replay_schedule`.
+    rate: the playback speed factor; max_gap_s: longest wall-clock wait between two consecutive
+    poses (recorded gap / rate) accepted, None for no limit (default :data:`MAX_GAP_S`).
     Vectorised: 100 000 lines load in a fraction of a second (``bench/replay_load.py``).
-    Returns :class:`ReplayPlan`. Raises FileFormatError for a malformed file, PluginError as
-    :func:`replay_schedule`.
+    Returns :class:`ReplayPlan`. Raises FileFormatError for a malformed file or a gap over
+    ``max_gap_s`` (file and line), PluginError as :func:`replay_schedule`.
     """
     from pipelines.io import read_tum
     trajectories = [read_tum(p, keep_hidden=True) for p in tum_paths]
     schedule = replay_schedule(trajectories, hide=hide, names=[str(p) for p in tum_paths])
+    _check_gaps(tum_paths, trajectories, schedule, rate, max_gap_s)
     t_xyz, q_xyzw = _rigid_to_pose(schedule.T)
     return ReplayPlan(schedule, t_xyz, q_xyzw)
 
 
-def _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers):
+def is_legal_topic(name):
+    """True for a legal ROS graph resource name usable as a topic (rosgraph.names.is_legal_name,
+    not empty)."""
+    try:
+        from rosgraph.names import is_legal_name
+    except ImportError:                                   # the same rule, without ROS installed
+        import re
+
+        def is_legal_name(n):
+            m = re.match(r"^[\~\/A-Za-z][\w\/]*$", n)
+            return m is not None and m.group(0) == n and "//" not in n
+    return isinstance(name, str) and name != "" and bool(is_legal_name(name))
+
+
+def _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers, max_gap_s=None):
     if not tum_paths:
         raise PluginError("replay: give at least one TUM file")
     if topics is None or len(topics) != len(tum_paths):
         raise PluginError(f"replay: one topic per TUM file; got {len(tum_paths)} file(s) and "
                           f"{0 if topics is None else len(topics)} topic(s)")
+    for t in topics:
+        if not is_legal_topic(t):
+            raise PluginError(f"replay: --topic {t!r}: not a legal ROS topic name (letters, digits, '_' and '/', "
+                              "starting with a letter or '/', e.g. /atracsys/Drill/measured_cp)")
     if len(set(topics)) != len(topics):
         raise PluginError(f"replay: topics must differ, got {list(topics)}")
+    if max_gap_s is not None and not (max_gap_s > 0):
+        raise PluginError(f"replay: max_gap_s must be > 0 s (or None / inf for no limit), got {max_gap_s}")
     if not (np.isfinite(rate) and rate > 0):
         raise PluginError(f"replay: rate must be a positive speed factor, got {rate}")
     if not (np.isfinite(start_delay) and start_delay >= 0):
@@ -202,7 +263,7 @@ def _wait_for_subscribers(publishers, count, timeout_s):
 
 
 def replay_files(tum_paths, topics, rate=1.0, loop=False, frame_id="tracker", hide=None, start_delay=0.5,
-                 wait_subscribers=0, wait_timeout_s=30.0, node_name="ambfpp_replay", out=None):
+                 wait_subscribers=0, wait_timeout_s=30.0, node_name="ambfpp_replay", out=None, max_gap_s=MAX_GAP_S):
     """Publish TUM pose files as ``geometry_msgs/PoseStamped`` at their recorded rate (a rospy node).
 
     tum_paths: TUM files (``t tx ty tz qx qy qz qw``, s, m; stamp-0 lines are hidden samples), one
@@ -212,6 +273,8 @@ def replay_files(tum_paths, topics, rate=1.0, loop=False, frame_id="tracker", hi
     start_delay: seconds to wait after advertising, for subscribers to connect. wait_subscribers:
     before that, wait until every topic has this many subscribers (at most ``wait_timeout_s``).
     node_name: base name of the (anonymous) node. out: stream for progress lines (stdout).
+    max_gap_s: longest wait between two consecutive poses accepted (see :func:`load_replay`).
+    Topics must be legal ROS names; both are checked before any node starts.
 
     Every other ``header.stamp`` is the time of publication, ``rospy.Time.now()``. Publication
     times follow the files' stamps to within the scheduler's jitter (sub-millisecond here); when a
@@ -220,8 +283,8 @@ def replay_files(tum_paths, topics, rate=1.0, loop=False, frame_id="tracker", hi
     not pair up, a file cannot be paced, or no ROS master answers.
     """
     out = out or sys.stdout
-    _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers)
-    plan = load_replay(tum_paths, hide=hide)
+    _check_arguments(tum_paths, topics, rate, start_delay, wait_subscribers, max_gap_s)
+    plan = load_replay(tum_paths, hide=hide, rate=rate, max_gap_s=max_gap_s)
     schedule, t_xyz, q_xyzw = plan.schedule, plan.t_xyz, plan.q_xyzw
 
     import rosgraph

@@ -295,3 +295,81 @@ def test_unmatched_left_and_right_images_are_reported(scene, tmp_path):
     assert len(res.stereo.pair_names) == 4 and res.stereo.pair_names[0] == "left01.png + right01.png"
     assert "unmatched right (2): right06.png, right09.png" in res.summary()
     assert json.loads((tmp_path / "out" / "report.json").read_text())["unmatched"]["left"] == ["left02.png"]
+
+
+def test_copies_of_one_view_are_refused_as_degenerate_and_leave_nothing(scene, tmp_path):
+    rng = np.random.default_rng(5)
+    one = scene[1][0]
+    copies = [np.clip(one.astype(int) + rng.integers(-1, 2, one.shape), 0, 255).astype(np.uint8) for _ in range(6)]
+    folder = _write_pngs(tmp_path / "same", copies, "left")           # near-identical: a still board filmed 6 times
+    out = tmp_path / "out"
+    with pytest.raises(CameraError) as e:
+        calibrate_camera(folder, CHESS, options=CalibrationOptions(k_coefficients=2), out_dir=out, progress=False)
+    msg = str(e.value)
+    assert "degenerate views: the 6 views show the board in only 1 distinct pose(s)" in msg, msg
+    assert "left02.png = left01.png" in msg and "left06.png = left01.png" in msg and "\n" not in msg
+    assert not out.exists()                                           # no overlays, no report
+
+
+def test_repeated_views_among_distinct_ones_are_left_out_with_a_warning(scene, tmp_path):
+    views = list(scene[1][:5]) + [scene[1][1], scene[1][3]]
+    folder = _write_pngs(tmp_path / "imgs", views, "left")
+    with pytest.warns(CameraWarning, match=r"2 view\(s\) repeat an earlier view .* left06\.png = left02\.png, "
+                                           r"left07\.png = left04\.png"):
+        res = calibrate_camera(folder, CHESS, options=CalibrationOptions(k_coefficients=2), progress=False)
+    assert res.calibration.view_names == [f"left{i:02d}.png" for i in range(1, 6)]
+
+
+def test_parallel_boards_are_refused_as_degenerate(tmp_path):
+    R = geometry.so3_exp([0.35, 0.2, 0.1])                   # one orientation, five positions
+    views = [sy.render_board_view(CHESS, K, DIST, geometry.make_transform(R, t), SIZE, blur_px=0.8)
+             for t in ([-0.05, -0.03, 0.22], [-0.03, -0.02, 0.25], [-0.06, -0.01, 0.2], [-0.04, -0.035, 0.24])]
+    other = sy.render_board_view(CHESS, K, DIST, geometry.make_transform(geometry.so3_exp([-0.3, 0.1, 0]),
+                                                                          [-0.04, -0.03, 0.22]), SIZE, blur_px=0.8)
+    for images, n in ((views, 1), (views + [other], 2)):
+        with pytest.raises(CameraError, match=f"degenerate views: the board lies in only {n} orientation\\(s\\) over "
+                                              f"the {len(images)} views used"):
+            calibrate_camera(images, CHESS, options=CalibrationOptions(k_coefficients=2), progress=False)
+
+
+def test_step_applies_to_folders_and_must_be_at_least_one(scene, tmp_path):
+    folder = _write_pngs(tmp_path / "imgs", scene[1][:8], "left")
+    res = calibrate_camera(folder, CHESS, options=CalibrationOptions(k_coefficients=2), step=2, progress=False)
+    assert res.calibration.view_names == ["left01.png", "left03.png", "left05.png", "left07.png"]
+    assert "4/4 images" in res.summary()
+    with pytest.raises(CameraError, match="step 4: every 4th image leaves 2 image\\(s\\), a calibration needs at least 3"):
+        calibrate_camera(folder, CHESS, step=4, out_dir=tmp_path / "o4", progress=False)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(CameraError, match="step: expected a whole number ≥ 1"):
+            calibrate_camera(folder, CHESS, step=bad, out_dir=tmp_path / "o0", progress=False)
+        with pytest.raises(CameraError, match="step: expected a whole number ≥ 1"):
+            calibrate_stereo(folder, folder, CHESS, step=bad, out_dir=tmp_path / "o0", progress=False)
+    assert not (tmp_path / "o4").exists() and not (tmp_path / "o0").exists()
+
+
+def test_overlays_only_after_success_and_camera_names_are_plain(scene, tmp_path):
+    folder = _write_pngs(tmp_path / "imgs", scene[1][:5], "left")
+    res = calibrate_camera(folder, CHESS, options=CalibrationOptions(k_coefficients=2), out_dir=tmp_path / "ok",
+                           progress=False)
+    overlays = sorted(p.name for p in (tmp_path / "ok" / "overlays" / "camera").iterdir())
+    assert overlays == [f"left{i:02d}.jpg" for i in range(1, 6)]
+    assert res.detections.overlay_dir == tmp_path / "ok" / "overlays" / "camera"
+    with pytest.raises(CameraError, match="usable view"):                    # refused after detection
+        calibrate_camera(folder.glob("left0[12].png"), CHESS, out_dir=tmp_path / "few", progress=False)
+    assert not (tmp_path / "few").exists()
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    for name in ("../../escape", str(tmp_path / "abs"), "a/b", "..", ""):
+        with pytest.raises(CameraError, match="camera name: expected a plain name"):
+            calibrate_camera(folder, CHESS, out_dir=tmp_path / "named", name=name, progress=False)
+        with pytest.raises(CameraError, match="camera name: expected a plain name"):
+            calibrate_stereo(folder, folder, CHESS, out_dir=tmp_path / "named", names=("left", name), progress=False)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before   # nothing written anywhere
+
+
+def test_stereo_refused_after_both_monos_leaves_no_overlays(scene, tmp_path):
+    left = _write_pngs(tmp_path / "L", scene[1][:5], "left")
+    right = _write_pngs(tmp_path / "R", [cv2.resize(img, (800, 600)) for img in scene[2][:5]], "right")
+    with pytest.raises(CameraError, match="stereoRectify needs one image size"):
+        calibrate_stereo(left, right, CHESS, options=CalibrationOptions(k_coefficients=2), out_dir=tmp_path / "out",
+                         progress=False)
+    assert not (tmp_path / "out").exists()

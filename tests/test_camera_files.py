@@ -89,12 +89,23 @@ def test_reads_a_file_written_by_ros(tmp_path):
      "rows × cols = 9 but data has 8"),
     ("data: [430.2, 0, 306.6, 0, 430.1, 240.3, 0, 0, 1]", "data: [-430.2, 0, 306.6, 0, 430.1, 240.3, 0, 0, 1]",
      "fx, fy > 0"),
+    ("data: [-0.36, 0.11, 0.002, -0.001, 0]", "data: [1e300, 0.11, 0.002, -0.001, 0]",
+     "bad.yaml:\\d+: distortion_coefficients: k1 = 1e\\+300 is absurd: expected \\|coefficient\\| ≤ 1e\\+06"),
+    ("data: [-0.36, 0.11, 0.002, -0.001, 0]", "data: [-0.36, 0.11, 0.002, -0.001, -2e7]",
+     "distortion_coefficients: k3 = -2e\\+07 is absurd"),
 ])
 def test_camera_yaml_errors_name_the_key(tmp_path, old, new, message):
     assert old in ROS_YAML
     (tmp_path / "bad.yaml").write_text(ROS_YAML.replace(old, new, 1))
     with pytest.raises(FileFormatError, match=message):
         read_camera_yaml(tmp_path / "bad.yaml")
+
+
+def test_large_but_real_distortion_coefficients_still_read(tmp_path):
+    # narrow-field lenses fit k3 in the hundreds and rational denominators alike: they are not absurd
+    (tmp_path / "ok.yaml").write_text(ROS_YAML.replace("data: [-0.36, 0.11, 0.002, -0.001, 0]",
+                                                       "data: [-0.36, 0.11, 0.002, -0.001, 950.0]", 1))
+    assert read_camera_yaml(tmp_path / "ok.yaml").dist[4] == 950.0
 
 
 def test_write_refuses_a_model_that_would_not_read_back(tmp_path):

@@ -135,3 +135,26 @@ def test_bag_topic_source(interlaced, tmp_path):
     assert np.array_equal(first, deinterlace(interlaced.frames[0], "top"))
     with pytest.raises(VideoError, match="needs --topic"):
         list(deinterlace_video(tmp_path / "rec.bag", tmp_path / "o2", progress=False).written)
+
+
+@pytest.mark.parametrize("odd", ["smaller", "gray"])
+def test_a_folder_of_mixed_image_sizes_is_refused_naming_the_image_and_leaves_nothing(tmp_path, capsys, odd):
+    rng = np.random.default_rng(3)
+    src = tmp_path / "vid"
+    src.mkdir()
+    for i in range(4):
+        img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+        if i == 2:
+            img = img[:24, :32] if odd == "smaller" else img[:, :, 0]
+        cv2.imwrite(str(src / f"{i:03d}.png"), img)
+    out = tmp_path / "out"
+    with pytest.raises(VideoError) as e:
+        deinterlace_video(src, out, progress=False)
+    want = "32×24 px, 3 channels" if odd == "smaller" else "64×48 px, 1 channel"
+    assert str(e.value).startswith(f"{src / '002.png'}: frame 2 is {want}, but the first frame ({src / '000.png'}) is "
+                                   "64×48 px, 3 channels"), str(e.value)
+    assert not out.exists()                      # the two frames written before the odd one are gone too
+    assert main(["video", "deinterlace", str(src), "--out", str(out)]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if "error" in ln]
+    assert len(err) == 1 and "002.png" in err[0]
+    assert not out.exists()

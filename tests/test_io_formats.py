@@ -145,6 +145,26 @@ def test_yaml_nesting_limit_duplicates_and_lines(tmp_path):
     raises_at(lambda: io.read_transform_yaml(p), p, 3, "units: expected one of")
 
 
+def test_yaml_billion_laughs_and_recursive_aliases_are_refused_quickly(tmp_path):
+    import time
+    p = tmp_path / "laughs.yaml"
+    rows = ["a: &a ['lol', 'lol', 'lol', 'lol', 'lol', 'lol', 'lol', 'lol', 'lol']"]
+    rows += [f"{c}: &{c} [{', '.join(['*' + chr(ord(c) - 1)] * 9)}]" for c in "bcdefghi"]
+    p.write_text("\n".join(rows) + "\n")
+    start = time.monotonic()
+    raises_at(lambda: io.read_yaml_mapping(p, "x"), p, 7, f"YAML aliases expand to more than {sp.MAX_EXPANDED_NODES} "
+              "nodes (a 'billion laughs' file?)")
+    raises_at(lambda: io.read_transform_yaml(p), p, 7, "billion laughs")
+    assert time.monotonic() - start < 5
+    for text in ("a: &a [*a]\n", "m: &m {b: [1, *m]}\n"):
+        p.write_text(text)
+        raises_at(lambda: io.read_yaml_mapping(p, "x"), p, 1, "recursive alias")
+    p.write_text("".join(f"l{i}: &l{i} [{'*l%d' % (i - 1) if i else 1}]\n" for i in range(40)))
+    raises_at(lambda: io.read_yaml_mapping(p, "x"), p, sp.MAX_DEPTH + 1, "aliases nest more than")
+    p.write_text("base: &b {x: 1}\nother:\n  <<: *b\n  y: 2\nboth: [*b, *b]\n")   # ordinary aliases still load
+    assert io.read_yaml_mapping(p, "x") == {"base": {"x": 1}, "other": {"x": 1, "y": 2}, "both": [{"x": 1}] * 2}
+
+
 def test_transform_yaml_refuses_absurd_translations(tmp_path):
     p = tmp_path / "t.yaml"
     p.write_text("units: mm\nmatrix: [[1, 0, 0, 2e9], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
@@ -274,6 +294,18 @@ def test_frame_times_csv_must_increase(tmp_path):
     p = tmp_path / "t.csv"
     p.write_text("frame_time\n1.0\n2.0\n1.5\n")
     raises_at(lambda: io.read_frame_times(p), p, 4, "is before the time 2.0 of line 3")
+    for text, line in (("frame_time\n1.0\n2.0\n2.0\n", 4), ("1.0\n1.0\n", 2),
+                       ("file,frame_time\na.png,1.0\nb.png,1.0\n", 3)):     # a repeated time: strictly increasing
+        p.write_text(text)
+        raises_at(lambda: io.read_frame_times(p), p, line, "repeats the time 1.0" if line != 4 else "repeats the time 2.0",
+                  "must increase strictly")
+
+
+def test_frames_csv_lines_come_with_the_frames(tmp_path):
+    p = tmp_path / "frames.csv"
+    p.write_text("# made by hand\nfile,frame_time\n\na.png,1.0\n# skip\nb.png,2.0\n")
+    files, times, lines = io.read_frames_csv(p, with_lines=True)
+    assert [f.name for f in files] == ["a.png", "b.png"] and list(times) == [1.0, 2.0] and lines == [4, 6]
 
 
 # --------------------------------------------------------------------------- stereo YAML

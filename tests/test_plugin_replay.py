@@ -127,6 +127,10 @@ def test_schedule_rejects(times, hide, match):
     (dict(topics=["/a", "/b"]), "one topic per TUM file"),
     (dict(topics=["/a"], rate=0.0), "positive speed factor"),
     (dict(topics=["/a"], start_delay=-1.0), "start_delay"),
+    (dict(topics=["bad topic!"]), "--topic 'bad topic!': not a legal ROS topic name"),
+    (dict(topics=["/a//b"]), "not a legal ROS topic name"),
+    (dict(topics=[""]), "not a legal ROS topic name"),
+    (dict(topics=["/a"], max_gap_s=0.0), "max_gap_s must be > 0"),
 ])
 def test_replay_argument_errors(tmp_path, kwargs, match):
     write_tum(tmp_path / "a.tum", [1.0, 2.0], np.tile(np.eye(4), (2, 1, 1)))
@@ -140,6 +144,37 @@ def test_replay_without_master_says_so(tmp_path, monkeypatch):
     monkeypatch.setenv("ROS_MASTER_URI", f"http://127.0.0.1:{free_port()}")
     with pytest.raises(PluginError, match="no ROS master"):
         replay_files([tmp_path / "a.tum"], ["/a"])
+
+
+def test_a_long_gap_between_poses_is_refused_at_load_time_with_file_and_line(tmp_path, capsys):
+    from pipelines.cli import main
+    p = tmp_path / "gap.tum"
+    p.write_text("# tool\n1.0 0 0 0 0 0 0 1\n1.1 0 0 0 0 0 0 1\n\n1000001.0 0 0 0 0 0 0 1\n")
+    with pytest.raises(FileFormatError, match=r"gap\.tum:5: stamp 1000001\.000000 s comes 1e\+06 s after the previous "
+                                              r"pose \(line 3\): the replay would wait 1e\+06 s"):
+        load_replay([p])
+    # the wait is wall time: a fast enough rate makes it short, and a larger limit or none accepts it
+    assert len(load_replay([p], rate=1e6).schedule) == 3
+    assert len(load_replay([p], max_gap_s=None).schedule) == 3
+    q = tmp_path / "later.tum"                          # each file is fine; together they leave a gap
+    write_tum(q, [50.0, 50.1], np.tile(np.eye(4), (2, 1, 1)))
+    write_tum(tmp_path / "early.tum", [1.0, 1.1], np.tile(np.eye(4), (2, 1, 1)))
+    with pytest.raises(FileFormatError, match="later.tum: its poses continue 48.9 s after the last pose"):
+        load_replay([tmp_path / "early.tum", q])
+    # the CLI: exit 2, one line, before any ROS node starts (no master needed)
+    assert main(["replay", str(p), "--topic", "/a", "--start-delay", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "gap.tum:5:" in err[0] and "--max-gap" in err[0], err
+    assert main(["replay", str(p), "--topic", "bad topic!", "--start-delay", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not a legal ROS topic name" in err[0], err
+
+
+def test_plugin_without_config_is_a_usage_error(capsys):
+    from pipelines.cli import main
+    assert main(["plugin"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "give --config scene.yaml" in err[0], err
 
 
 # --------------------------------------------------------------------------- loading (vectorised)

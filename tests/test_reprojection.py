@@ -149,3 +149,68 @@ def test_board_poses_by_pnp(tmp_path, capsys):
     assert np.allclose(read_tum(tmp_path / "v2.tum").times, 100 + np.arange(5) / 10)
     with pytest.raises(Exception, match="at least 6 corners"):
         board_pose(np.zeros((4, 2)), np.zeros((4, 3)), CAMERA)
+
+
+@pytest.mark.parametrize("bad, fragment", [
+    ("frames/none.png", "no such file"),                       # missing
+    ("/etc/passwd", "not a readable image"),                    # outside the folder, not an image
+    ("../../x.png", "no such file"),
+    ("frames\\f1.png", "a Windows path? use / as the separator"),
+    ("corrupt", "not a readable image"),                        # the file is there but damaged
+    ("empty", "not a readable image"),                          # 0 bytes
+])
+def test_a_listed_frame_that_cannot_be_read_is_an_input_error(tmp_path, capsys, bad, fragment):
+    T_tm, T_cb = rig(4, seed=21)
+    rng = np.random.default_rng(22)
+    (tmp_path / "frames").mkdir()
+    times = 10.0 + np.arange(4) / 30
+    for i, T in enumerate(T_cb):
+        cv2.imwrite(str(tmp_path / "frames" / f"f{i}.png"),
+                    render_board_view(BOARD, K, DIST, T, (640, 480), blur_px=0.7, noise_sigma=1.0, rng=rng))
+    names = [f"frames/f{i}.png" for i in range(4)]
+    if bad == "corrupt":
+        (tmp_path / "frames" / "f1.png").write_bytes((tmp_path / "frames" / "f1.png").read_bytes()[:200])
+    elif bad == "empty":
+        (tmp_path / "frames" / "f1.png").write_bytes(b"")
+    else:
+        names[1] = bad
+    (tmp_path / "frames.csv").write_text("file,frame_time\n" + "".join(f"{n},{float(t)!r}\n" for n, t in zip(names, times)))
+    write_tum(tmp_path / "paired.tum", times, T_tm)
+    write_camera_yaml(tmp_path / "camera.yaml", CAMERA)
+    write_board_yaml(tmp_path / "board.yaml", BOARD)
+    write_transform_yaml(tmp_path / "T_tb.yaml", TransformRecord(T_TRACKER_BOARD, "tracker", "board"))
+    write_transform_yaml(tmp_path / "X.yaml", TransformRecord(X_TRUE, "marker", "cam"))
+    out = tmp_path / "out"
+    assert main(["analyze", "reprojection", str(tmp_path / "X.yaml"), "--camera", str(tmp_path / "camera.yaml"),
+                 "--board", str(tmp_path / "board.yaml"), "--target", str(tmp_path / "T_tb.yaml"), "--poses",
+                 str(tmp_path / "paired.tum"), "--frames", str(tmp_path / "frames.csv"), "--out", str(out)]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip() and not ln.startswith("detect:")]
+    assert len(err) == 1, err                   # (the progress bar aside) one line, no warning before it
+    assert f"{tmp_path / 'frames.csv'}:3: frame image cannot be read" in err[0] and fragment in err[0], err
+    assert not out.exists()
+
+
+def test_board_poses_name_the_frame_when_pnp_fails(tmp_path, capsys):
+    from pipelines.camera.pnp import board_poses
+    from pipelines.camera.sources import View
+    from pipelines.errors import CameraError
+    _, T_cb = rig(2, seed=31)
+    rng = np.random.default_rng(32)
+    views = [View(name=f"f{i}.png", image=render_board_view(BOARD, K, DIST, T, (640, 480), rng=rng))
+             for i, T in enumerate(T_cb)]
+    absurd = CameraModel(K, np.array([1e300, 0, 0, 0, 0.0]), 640, 480)     # in memory: no reader refused it
+    with pytest.raises(CameraError, match=r"no board pose in any of 2 frames \(first: f0\.png: PnP gave a non-finite "
+                                          r"pose"):
+        board_poses(views, [1.0, 2.0], BOARD, absurd, progress=False)
+    # from a file, the camera YAML reader refuses it first, naming the file and the key
+    for i, v in enumerate(views):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), v.image)
+    write_board_yaml(tmp_path / "board.yaml", BOARD)
+    write_camera_yaml(tmp_path / "camera.yaml", CAMERA)
+    text = (tmp_path / "camera.yaml").read_text()
+    (tmp_path / "camera.yaml").write_text(text.replace("data: [-0.12,", "data: [1.0e+300,", 1))
+    assert main(["video", "board-poses", str(tmp_path), "--camera", str(tmp_path / "camera.yaml"), "--board",
+                 str(tmp_path / "board.yaml"), "-o", str(tmp_path / "v.tum")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "camera.yaml:" in err[0] and "distortion_coefficients: k1 = 1e+300 is absurd" in err[0], err
+    assert not (tmp_path / "v.tum").exists()

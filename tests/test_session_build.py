@@ -174,6 +174,36 @@ def test_bag_export_writes_one_tum_per_tool(tmp_path):
         export_poses(bag, tmp_path / "o2", topics=["/atracsys/Nope/measured_cp"])
 
 
+def test_bag_export_of_a_named_topic_that_is_always_hidden_is_an_error(tmp_path):
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+    from pipelines.bag import export_poses
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    PoseStamped, Header = ts.types["geometry_msgs/msg/PoseStamped"], ts.types["std_msgs/msg/Header"]
+    Pose, Point, Quat = ts.types["geometry_msgs/msg/Pose"], ts.types["geometry_msgs/msg/Point"], ts.types["geometry_msgs/msg/Quaternion"]
+    Time = ts.types["builtin_interfaces/msg/Time"]
+    bag = tmp_path / "t.bag"
+    with Writer(bag) as w:
+        conns = {tool: w.add_connection(f"/atracsys/{tool}/measured_cp", PoseStamped.__msgtype__, typestore=ts)
+                 for tool in ("Drill", "Phantom")}
+        for i in range(10):
+            for tool, c in conns.items():
+                stamp = Time(sec=0, nanosec=0) if tool == "Drill" else Time(sec=10, nanosec=i * 10_000_000)
+                msg = PoseStamped(header=Header(seq=i, stamp=stamp, frame_id="tracker"),
+                                  pose=Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=Quat(x=0, y=0, z=0, w=1)))
+                w.write(c, 10 * 10**9 + i * 10**7, ts.serialize_ros1(msg, PoseStamped.__msgtype__))
+    # all topics: the hidden tool is a note, the other is written
+    res = export_poses(bag, tmp_path / "all")
+    assert sorted(p.name for p in (tmp_path / "all").iterdir()) == ["Phantom.tum"]
+    assert "no visible pose, not written" in res.summary()
+    # named: an error naming the bag and the topic, and nothing written (not even the good topic)
+    with pytest.raises(FileFormatError) as e:
+        export_poses(bag, tmp_path / "named", topics=["/atracsys/Phantom/measured_cp", "/atracsys/Drill/measured_cp"])
+    assert str(e.value).startswith(f"{bag}: topic /atracsys/Drill/measured_cp: no visible pose to export (10 messages: "
+                                   "10 hidden"), str(e.value)
+    assert not (tmp_path / "named").exists()
+
+
 def test_digitize_windows_give_landmark_pairs_and_spans(tmp_path):
     rng = np.random.default_rng(8)
     tip = np.array([0.0, 0.0, 0.12])
@@ -211,6 +241,18 @@ def test_digitize_windows_give_landmark_pairs_and_spans(tmp_path):
     (tmp_path / "bad.csv").write_text("name,t_start,t_end\nz,50,51\n")
     with pytest.raises(RegistrationError, match="window.*of z"):
         digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "x.csv", windows=tmp_path / "bad.csv")
+    # a landmark name given twice, in the windows or in the model points, is refused with both lines
+    rows = (tmp_path / "win.csv").read_text().splitlines()
+    (tmp_path / "dup_win.csv").write_text("\n".join(rows + [rows[1]]) + "\n")
+    with pytest.raises(FileFormatError, match=r"dup_win\.csv:5: name 'a' given twice \(first on line 2\)"):
+        digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "d.csv", windows=tmp_path / "dup_win.csv",
+                       model_points=tmp_path / "model.csv")
+    rows = (tmp_path / "model.csv").read_text().splitlines()
+    (tmp_path / "dup_model.csv").write_text("\n".join(rows + [rows[2]]) + "\n")
+    with pytest.raises(FileFormatError, match=r"dup_model\.csv:6: name 'c' given twice \(first on line 3\)"):
+        digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "d.csv", windows=tmp_path / "win.csv",
+                       model_points=tmp_path / "dup_model.csv")
+    assert not (tmp_path / "d.csv").exists()
 
 
 @pytest.mark.parametrize("fault, expected", [

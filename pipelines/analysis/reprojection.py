@@ -14,13 +14,14 @@ e · Z / f millimetres in the board's plane (f = the mean of fx and fy): the siz
 on the object.
 """
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .. import geometry
-from ..errors import AnalysisError
+from ..errors import AnalysisError, FileFormatError
 
 
 @dataclass
@@ -127,10 +128,20 @@ def evaluate_reprojection(camera_yaml, board_yaml, x_yamls, target_yaml, poses_t
     camera = read_camera_yaml(camera_yaml)
     board = read_board_yaml(board_yaml)
     T_tb = read_transform_yaml(target_yaml).matrix
-    files, times = read_frames_csv(frames_csv)
+    files, times, lines = read_frames_csv(frames_csv, with_lines=True)
     traj = read_tum(poses_tum)
     views = [View(name=p.name, path=p) for p in files]
-    dets = detect_views(views, board, progress=progress, desc="detect").detections
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        dets = detect_views(views, board, progress=progress, desc="detect").detections
+    for f, line, det in zip(files, lines, dets):
+        if det.image_size is None:                    # a frame named in the CSV that cannot be read
+            hint = " (a Windows path? use / as the separator)" if "\\" in str(f) else ""
+            why = det.warning[len("unreadable ("):-1] if det.warning.startswith("unreadable (") else det.warning
+            raise FileFormatError(frames_csv, line, f"frame image cannot be read: {why}{hint}; every frame listed "
+                                  "must be a readable image")
+    for w in caught:                                  # the other warnings (board not found, ...) as they were
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     poses = poses_at_times(times, traj.times, traj.T)
     results = [reprojection_errors(camera, read_transform_yaml(x).matrix, T_tb, poses, dets, label=Path(x).name)
                for x in x_yamls]

@@ -108,6 +108,14 @@ FALLBACK_K_COEFFICIENTS = 2
 PP_SIGMA_WARN_PX = 2.0
 PP_SIGMA_WARN_FRACTION = 0.005
 DETECTOR_OPTIONS = (None, "classic", "sb", "auto")
+#: two views with the same corners, each within this many px of the other's, show the board in
+#: the same pose (a copied image, or a still board filmed twice): the repeat adds no constraint
+DUPLICATE_VIEW_PX = 1.0
+#: board planes whose normals are closer than this count as one orientation: parallel boards
+#: give Zhang's closed form no new constraint on the intrinsics
+ORIENTATION_TOLERANCE_DEG = 2.0
+#: fewest distinct board orientations a calibration needs (Zhang 2000: three non-parallel views)
+MIN_ORIENTATIONS = 3
 #: termination of the cross-validation fits (COUNT + EPS, iterations, relative step): they start
 #: at the all-views fit; 1e-7 moves the intrinsics by < 1e-6 px against OpenCV's default
 CV_CRITERIA = (3, 50, 1e-7)
@@ -343,6 +351,85 @@ def views_to_reject(per_view_rms, k):
 def _std_dict(std, n_dist):
     s = np.asarray(std, dtype=np.float64).ravel()
     return {name: float(s[i]) for i, name in enumerate(_INTRINSIC_NAMES[:4 + n_dist])}
+
+
+def repeated_views(detections, tol_px=DUPLICATE_VIEW_PX):
+    """Views that repeat an earlier one: the same corner ids, every corner within ``tol_px`` px.
+
+    detections: sequence of found :class:`pipelines.camera.detect.Detection`. Returns
+    {index of the repeat: index of the first view it repeats}."""
+    groups = {}
+    for i, d in enumerate(detections):
+        groups.setdefault(tuple(np.asarray(d.ids).ravel().tolist()), []).append(i)
+    repeats = {}
+    for members in groups.values():
+        if len(members) < 2:
+            continue
+        C = np.array([np.asarray(detections[i].corners, dtype=np.float64).reshape(-1, 2) for i in members])
+        firsts = []                                   # positions (in members) of the views kept
+        for k in range(len(members)):
+            if firsts:
+                d = np.abs(C[firsts] - C[k]).max(axis=(1, 2))
+                j = int(np.argmin(d))
+                if d[j] <= tol_px:
+                    repeats[members[k]] = members[firsts[j]]
+                    continue
+            firsts.append(k)
+    return repeats
+
+
+def orientation_groups(T_cam_board, tol_deg=ORIENTATION_TOLERANCE_DEG):
+    """Group board poses (N, 4, 4) by the direction of the board's normal (its z axis in the
+    camera frame): greedily, a view joins the first group whose first view's normal is within
+    ``tol_deg`` degrees (either sign). Returns a list of groups (lists of indices)."""
+    normals = np.asarray(T_cam_board, dtype=np.float64)[:, :3, 2]
+    cos_tol = np.cos(np.deg2rad(tol_deg))
+    groups = []
+    for i, n in enumerate(normals):
+        for g in groups:
+            if abs(float(normals[g[0]] @ n)) >= cos_tol:
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    return groups
+
+
+def _names_list(names, limit=6):
+    names = list(names)
+    return ", ".join(names[:limit]) + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def _drop_repeated_views(found, name):
+    """``found`` without the views that repeat an earlier one (warned about); CameraError when
+    fewer than :data:`MIN_VIEWS` distinct views remain (identical views fix nothing)."""
+    repeats = repeated_views(found)
+    if not repeats:
+        return found
+    kept = [d for i, d in enumerate(found) if i not in repeats]
+    pairs = [f"{found[i].name} = {found[j].name}" for i, j in sorted(repeats.items())]
+    if len(kept) < MIN_VIEWS:
+        raise CameraError(f"{name}: degenerate views: the {len(found)} views show the board in only {len(kept)} "
+                          f"distinct pose(s) ({_names_list(pairs)}: corners within {DUPLICATE_VIEW_PX:g} px); "
+                          f"identical views give no constraint on the intrinsics: take at least {MIN_ORIENTATIONS} "
+                          "views with the board at different orientations")
+    from .detect import CameraWarning
+    warnings.warn(f"{name}: {len(repeats)} view(s) repeat an earlier view (corners within {DUPLICATE_VIEW_PX:g} px) "
+                  f"and are left out: {_names_list(pairs)}", CameraWarning, stacklevel=3)
+    return kept
+
+
+def _check_orientations(poses, names, name):
+    """CameraError when the boards of the views used lie in fewer than :data:`MIN_ORIENTATIONS`
+    non-parallel planes (Zhang's degenerate configuration: the focal length is not fixed)."""
+    groups = orientation_groups(poses)
+    if len(groups) >= MIN_ORIENTATIONS:
+        return
+    listing = "; ".join(_names_list(names[i] for i in g) for g in groups)
+    raise CameraError(f"{name}: degenerate views: the board lies in only {len(groups)} orientation(s) over the "
+                      f"{len(names)} views used (parallel within {ORIENTATION_TOLERANCE_DEG:g}°: {listing}); "
+                      f"parallel boards give no constraint on the focal length: tilt the board differently in at "
+                      f"least {MIN_ORIENTATIONS} views")
 
 
 def _check_min_views(n, options, what):
@@ -638,6 +725,8 @@ def calibrate_mono(detections, options=None, name="camera", cross_validate=False
         found = full
         fixed_point = board.fixed_point_index
     _check_min_views(len(found), options, f"{name}: {len(detections)} images, board found in {len(found)}")
+    found = _drop_repeated_views(found, name)
+    _check_min_views(len(found), options, f"{name}: {len(detections)} images, {len(found)} distinct views of the board")
     obj = [d.object_points for d in found]
     img = [d.corners for d in found]
     selection = None
@@ -669,6 +758,7 @@ def calibrate_mono(detections, options=None, name="camera", cross_validate=False
         for i, e in zip(idx[bad], errs[bad]):
             rejected.append({"name": found[i].name, "rms_px": float(e), "threshold_px": bound, "round": len(rounds)})
         used[idx[bad]] = False
+    _check_orientations(poses, [found[i].name for i in idx], name)
     cov, _ = intrinsic_covariance(view_obj, [img[i] for i in idx], K, dist, poses, options.free_intrinsics(k_coef),
                                   options.fix_aspect)
     std = _std_dict(np.sqrt(np.diag(cov)), dist.size)
@@ -1065,6 +1155,63 @@ def _mono_summary(cal, det, camera=None, refined=False):
     return [first, f"  {cal.camera.name}: radial terms {terms}; {why}"]
 
 
+def _check_camera_names(names):
+    """Camera names become file names (``{name}.yaml``, ``overlays/{name}/``): each must be a
+    plain name (:func:`pipelines.io.base.is_plain_name`), never a path."""
+    from ..io.base import is_plain_name
+    for n in names:
+        if not is_plain_name(n):
+            raise CameraError(f"camera name: expected a plain name (letters, digits, '_', '.', '-'; not a path, "
+                              f"not '.' or '..'), got {n!r}")
+
+
+def _check_step_left_enough(step, n, options, what="image"):
+    """CameraError when taking every ``step``-th image left fewer than ``options.min_views``."""
+    if step > 1 and n < options.min_views:
+        raise CameraError(f"step {step}: every {step}th {what} leaves {n} {what}(s), a calibration needs at least "
+                          f"{options.min_views} (use a smaller --step)")
+
+
+class _OverlayStaging:
+    """Overlay images are drawn during detection, before anyone knows whether the calibration
+    will succeed: they go to a temporary folder (``folder``, None when ``out_dir`` is None) and
+    :meth:`publish` moves them to ``out_dir/overlays`` once everything else is written; on a
+    failure the temporary folder is removed and ``out_dir`` gets no overlays."""
+
+    def __init__(self, out_dir):
+        self.out_dir = out_dir
+        self.folder = None
+
+    def __enter__(self):
+        import tempfile
+        if self.out_dir is not None:
+            self.folder = tempfile.mkdtemp(prefix="ambfpp-overlays-")
+        return self
+
+    def publish(self, detection_sets):
+        import os
+        import shutil
+        from pathlib import Path
+        src, dst = Path(self.folder) / "overlays", Path(self.out_dir) / "overlays"
+        for f in sorted(src.rglob("*")) if src.is_dir() else []:
+            if f.is_file():
+                target = dst / f.relative_to(src)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                try:
+                    os.replace(f, target)
+                except OSError:                       # another file system: copy
+                    shutil.copyfile(f, target)
+        for d in detection_sets:
+            if d.overlay_dir is not None:
+                d.overlay_dir = dst / Path(d.overlay_dir).relative_to(src)
+
+    def __exit__(self, *exc):
+        import shutil
+        if self.folder is not None:
+            shutil.rmtree(self.folder, ignore_errors=True)
+        return False
+
+
 def _board(board):
     from .board import Board, read_board_yaml
     return board if isinstance(board, Board) else read_board_yaml(board)
@@ -1080,24 +1227,33 @@ def calibrate_camera(images, board, options=None, out_dir=None, topic=None, name
     keep the one :func:`select_detector` prefers). out_dir: where to write ``{name}.yaml``
     (ROS camera_calibration: R = I, P = [K | 0]), ``report.md``, ``report.json``,
     ``per_view_errors.png`` and ``overlays/{name}/*.jpg`` (``overlays/{name}/{detector}/`` with
-    ``detector="auto"``); None writes nothing. step: use every step-th bag message.
+    ``detector="auto"``); None writes nothing, and overlays are moved into ``out_dir`` only once
+    everything else is written (a refused calibration leaves none). name: a plain name (it
+    becomes a file name). step: use every step-th image (folder, list or bag message), a whole
+    number ≥ 1. Views that repeat an earlier one are left out with a warning; too few distinct
+    views, or boards in fewer than :data:`MIN_ORIENTATIONS` orientations, raise CameraError.
     Returns :class:`CameraCalibrationResult`.
     """
     from pathlib import Path
     from ..io import write_camera_yaml
     from .report import write_calibration_report
-    from .sources import resolve_views
+    from .sources import check_step, resolve_views
+    _check_camera_names([name])
+    check_step(step)
     board = _board(board)
     options = options or CalibrationOptions()
     views = resolve_views(images, topic=topic, step=step)
-    dets, cals, choice = _detect_and_calibrate([views], board, options, out_dir, [name], workers, progress)
-    det, cal = dets[0], cals[0]
-    files = {}
-    if out_dir is not None:
-        out = Path(out_dir)
-        files["camera_yaml"] = write_camera_yaml(out / f"{name}.yaml", cal.camera)
-        files.update(write_calibration_report(out, [cal], [det], board=det.board, options=options,
-                                              warnings=det.warnings + cal.warnings, detector_selection=choice))
+    _check_step_left_enough(step, len(views), options)
+    with _OverlayStaging(out_dir) as staging:
+        dets, cals, choice = _detect_and_calibrate([views], board, options, staging.folder, [name], workers, progress)
+        det, cal = dets[0], cals[0]
+        files = {}
+        if out_dir is not None:
+            out = Path(out_dir)
+            files["camera_yaml"] = write_camera_yaml(out / f"{name}.yaml", cal.camera)
+            files.update(write_calibration_report(out, [cal], [det], board=det.board, options=options,
+                                                  warnings=det.warnings + cal.warnings, detector_selection=choice))
+            staging.publish(dets)
     return CameraCalibrationResult(calibration=cal, detections=det, files=files, detector_selection=choice)
 
 
@@ -1116,22 +1272,34 @@ def calibrate_stereo(left, right=None, board=None, options=None, out_dir=None, l
     ``per_view_errors.png`` and overlays; None writes nothing. Unmatched images are warned
     about and listed in the report. Returns :class:`StereoCalibrationResult`.
     """
-    from pathlib import Path
-    from ..io import TransformRecord, write_camera_yaml, write_transform_yaml
     from .detect import CameraWarning
-    from .report import write_calibration_report, write_stereo_yaml
-    from .sources import resolve_stereo_views
+    from .sources import check_step, resolve_stereo_views
     if board is None:
         raise CameraError("calibrate_stereo: a board (Board or board YAML) is required")
+    names = tuple(names)
+    _check_camera_names(names)
+    if len(names) != 2 or names[0] == names[1]:
+        raise CameraError(f"calibrate_stereo: names must be two different camera names, got {names!r}")
+    check_step(step)
     board = _board(board)
     options = options or CalibrationOptions()
     pairs = resolve_stereo_views(left, right, left_topic=left_topic, right_topic=right_topic, max_dt=max_dt, step=step)
+    _check_step_left_enough(step, len(pairs), options, "pair")
     for side, unmatched in (("left", pairs.unmatched_left), ("right", pairs.unmatched_right)):
         if unmatched:
             warnings.warn(f"{len(unmatched)} {side} image(s) without a partner: {', '.join(unmatched[:10])}",
                           CameraWarning, stacklevel=2)
-    dets, monos, choice = _detect_and_calibrate([pairs.left, pairs.right], board, options, out_dir, list(names),
-                                                workers, progress)
+    with _OverlayStaging(out_dir) as staging:
+        return _calibrate_stereo_files(pairs, board, options, out_dir, staging, names, workers, progress)
+
+
+def _calibrate_stereo_files(pairs, board, options, out_dir, staging, names, workers, progress):
+    """The part of :func:`calibrate_stereo` after the views are known: detect, calibrate, write."""
+    from pathlib import Path
+    from ..io import TransformRecord, write_camera_yaml, write_transform_yaml
+    from .report import write_calibration_report, write_stereo_yaml
+    dets, monos, choice = _detect_and_calibrate([pairs.left, pairs.right], board, options, staging.folder,
+                                                list(names), workers, progress)
     st = calibrate_stereo_pair(dets[0], dets[1], monos[0], monos[1], options)
     files = {}
     if out_dir is not None:
@@ -1154,6 +1322,7 @@ def calibrate_stereo(left, right=None, board=None, options=None, out_dir=None, l
             board=dets[0].board, options=options,
             warnings=dets[0].warnings + dets[1].warnings + monos[0].warnings + monos[1].warnings,
             detector_selection=choice))
+        staging.publish(dets)
     return StereoCalibrationResult(left=monos[0], right=monos[1], stereo=st, detections_left=dets[0],
                                    detections_right=dets[1], unmatched_left=pairs.unmatched_left,
                                    unmatched_right=pairs.unmatched_right, files=files, detector_selection=choice)

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import geometry
-from ..errors import CameraError, VideoError
+from ..errors import CameraError, GeometryError, VideoError
 from ..io.tum import visible_mask
 
 #: fewest corners a pose is computed from
@@ -28,11 +28,16 @@ def board_pose(corners_px, object_points, camera):
     obj = np.asarray(object_points, dtype=np.float64).reshape(-1, 1, 3)
     if len(img) < MIN_CORNERS or len(obj) != len(img):
         raise CameraError(f"PnP needs at least {MIN_CORNERS} corners with board coordinates, got {len(img)}")
-    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE)
-    if not ok:
-        raise CameraError("PnP found no pose")
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            raise CameraError("PnP found no pose")
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+            raise CameraError("PnP gave a non-finite pose (check the camera's intrinsics and distortion)")
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    except cv2.error as e:
+        raise CameraError(f"PnP failed: {str(e).strip().splitlines()[-1]}") from None
     rms = float(np.sqrt(np.mean(np.sum((proj - img).reshape(-1, 2) ** 2, axis=1))))
     return geometry.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()), rms
 
@@ -75,8 +80,8 @@ def board_poses(views, times, board, camera, progress=True):
             continue
         try:
             T, e = board_pose(det.corners, det.object_points, camera)
-        except CameraError as err:
-            skipped.append((det.name, str(err)))
+        except (CameraError, GeometryError) as err:
+            skipped.append((det.name, str(err) if str(err).startswith("PnP") else f"PnP: {err}"))
             continue
         if not (np.all(np.isfinite(T)) and np.isfinite(e)):
             skipped.append((det.name, "PnP gave a non-finite pose"))
@@ -86,7 +91,8 @@ def board_poses(views, times, board, camera, progress=True):
         rms.append(e)
         names.append(det.name)
     if not keep_t:
-        raise CameraError(f"no board pose in any of {len(dets)} frames")
+        first = f" (first: {skipped[0][0]}: {skipped[0][1]})" if skipped else ""
+        raise CameraError(f"no board pose in any of {len(dets)} frames{first}")
     return BoardPoses(np.array(keep_t), np.array(keep_T), np.array(rms), names, skipped)
 
 

@@ -15,7 +15,7 @@ one, in time order.
 """
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -182,26 +182,37 @@ def is_bag(source):
     return isinstance(source, (str, Path)) and Path(source).suffix == ".bag"
 
 
+def check_step(step):
+    """``step`` as an int if it is a whole number ≥ 1 (use every step-th image), else CameraError."""
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 1:
+        raise CameraError(f"step: expected a whole number ≥ 1 (use every step-th image), got {step!r}")
+    return int(step)
+
+
 def resolve_views(source, topic=None, step=1):
     """Views of a mono source: a folder, a ``.bag`` file (with ``topic``), a sequence of image
-    paths, a sequence of arrays, or a list of :class:`View`."""
+    paths, a sequence of arrays, or a list of :class:`View`; every ``step``-th one (the first,
+    the (1 + step)-th, …) whatever the source."""
+    step = check_step(step)
     if isinstance(source, (str, Path)):
-        return views_from_bag(source, topic, step) if is_bag(source) else views_from_folder(source)
+        return views_from_bag(source, topic, step) if is_bag(source) else views_from_folder(source)[::step]
     items = list(source)
     if not items:
         raise CameraError("no images given")
     if all(isinstance(v, View) for v in items):
-        return items
+        return items[::step]
     if all(isinstance(v, (str, Path)) for v in items):
-        return [View(name=Path(p).name, path=Path(p)) for p in items]
+        return [View(name=Path(p).name, path=Path(p)) for p in items][::step]
     if all(isinstance(v, np.ndarray) for v in items):
-        return views_from_arrays(items)
+        return views_from_arrays(items)[::step]
     raise CameraError("images must be a folder, a .bag file, image paths, arrays or Views")
 
 
 def resolve_stereo_views(left, right=None, left_topic=None, right_topic=None, max_dt=0.005, step=1):
     """Stereo views: two folders, one ``.bag`` (with both topics), or two equal-length
-    sequences (arrays, paths or Views) paired by index."""
+    sequences (arrays, paths or Views) paired by index; every ``step``-th pair (of the bag's
+    messages: every step-th message of each topic)."""
+    step = check_step(step)
     if is_bag(left):
         if right is not None and not is_bag(right):
             raise CameraError(f"a stereo bag is one file with two topics; got a second source {right}")
@@ -209,7 +220,8 @@ def resolve_stereo_views(left, right=None, left_topic=None, right_topic=None, ma
     if right is None:
         raise CameraError("stereo calibration needs a left and a right source (two folders or one bag)")
     if isinstance(left, (str, Path)) and isinstance(right, (str, Path)):
-        return pair_stereo_folders(left, right)
+        pairs = pair_stereo_folders(left, right)
+        return replace(pairs, left=pairs.left[::step], right=pairs.right[::step])
     lv, rv = resolve_views(left), resolve_views(right)
     if len(lv) != len(rv):
         raise CameraError(f"{len(lv)} left and {len(rv)} right images: sequences are paired by index "
@@ -218,4 +230,4 @@ def resolve_stereo_views(left, right=None, left_topic=None, right_topic=None, ma
         for v in views:
             if v.path is None and not v.name.startswith(side):
                 v.name = f"{side}_{v.name}"
-    return StereoViews(left=lv, right=rv)
+    return StereoViews(left=lv[::step], right=rv[::step])

@@ -320,10 +320,12 @@ def export_poses(path, out_dir, topics=None):
     a repeated stamp keeps its first pose (TUM files are in strictly increasing time order), both
     said in the comment and the summary; a topic with no visible pose writes no file. Returns
     :class:`PoseExport`. Raises FileFormatError when
-    the bag holds no pose topic, or a named topic is missing or not PoseStamped.
+    the bag holds no pose topic, or a named topic is missing, not PoseStamped or without a
+    visible pose (then nothing is written; with ``topics`` None such a topic is only noted).
     """
     from .tum import write_tum
     info = bag_topics(path)
+    named = topics is not None
     if topics is None:
         topics = sorted(t for t, i in info.items() if i.msgtype in POSE_TYPES)
         if not topics:
@@ -337,9 +339,16 @@ def export_poses(path, out_dir, topics=None):
         names[n] = t
         if not is_plain_name(n):
             raise FileFormatError(path, None, f"topic {t}: the file name {n!r} it would give is not a plain name")
+    seqs = {t: read_poses(path, t) for t in names.values()}
+    if named:                                 # a topic asked for by name must give poses
+        for t, seq in seqs.items():
+            if len(seq) == 0:
+                raise FileFormatError(path, None, f"topic {t}: no visible pose to export ({seq.n_messages} messages: "
+                                      f"{seq.n_hidden} hidden (stamp 0), {len(seq.invalid)} invalid); the tool was "
+                                      "never seen")
     out, files, notes = Path(out_dir), {}, {}
     for n, t in names.items():
-        seq = read_poses(path, t)
+        seq = seqs[t]
         order = np.argsort(seq.times, kind="stable")
         keep = np.r_[True, np.diff(seq.times[order]) > 0] if len(order) else np.zeros(0, bool)
         late = seq.times[1:] < np.maximum.accumulate(seq.times)[:-1] if len(order) else np.zeros(0, bool)

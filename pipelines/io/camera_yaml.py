@@ -29,6 +29,11 @@ REFUSED_MODELS = {"equidistant": "equidistant (fisheye) distortion is not suppor
                                  "OpenCV's pinhole model, which would apply the wrong distortion; calibrate with "
                                  "plumb_bob or rational_polynomial, or give rectified images"}
 #: the keys of a ROS camera_calibration YAML, in the order ROS writes them
+#: OpenCV's order of the distortion coefficients (plumb_bob: the first 4 or 5, rational: all 8)
+DISTORTION_NAMES = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+#: largest |distortion coefficient| accepted: calibrated lenses (plumb_bob and rational alike)
+#: stay below about 1e3; beyond 1e6 the projection overflows or means nothing
+MAX_DISTORTION_COEFFICIENT = 1e6
 CAMERA_YAML_KEYS = ("image_width", "image_height", "camera_name", "camera_matrix", "distortion_model",
                     "distortion_coefficients", "rectification_matrix", "projection_matrix")
 #: largest image side accepted (pixels)
@@ -97,6 +102,12 @@ def check_camera_model(model):
                     ("rectification_matrix", model.R), ("projection_matrix", model.P)):
         if not np.all(np.isfinite(a)):
             problems.append(f"{name}: contains NaN or infinity")
+    big = np.flatnonzero(np.isfinite(model.dist) & (np.abs(model.dist) > MAX_DISTORTION_COEFFICIENT))
+    if big.size:
+        i = int(big[0])
+        label = DISTORTION_NAMES[i] if i < len(DISTORTION_NAMES) else f"coefficient {i + 1}"
+        problems.append(f"distortion_coefficients: {label} = {model.dist[i]:.6g} is absurd: expected |coefficient| ≤ "
+                        f"{MAX_DISTORTION_COEFFICIENT:g} (real lenses stay well below 1e3)")
     try:
         geometry.check_rotation(model.R, tol=1e-6, name="rectification_matrix")
     except GeometryError as e:

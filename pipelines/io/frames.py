@@ -37,9 +37,10 @@ def _check_order(path, lineno, t, last):
                               "(sort the rows by frame_time)")
 
 
-def read_frames_csv(path):
+def read_frames_csv(path, with_lines=False):
     """Read a frames CSV (see the module docstring). Returns (paths (list of Path, resolved
-    against the CSV's folder), times (F,) seconds)."""
+    against the CSV's folder), times (F,) seconds) and, with ``with_lines``, also the line
+    number of each frame (list of int), for messages about a frame."""
     path = Path(path)
     rows = content_lines(path, "a frames CSV (file,frame_time)")
     if not rows:
@@ -49,7 +50,7 @@ def read_frames_csv(path):
         if col not in header:
             raise FileFormatError(path, rows[0][0], f"header is missing column {col} (got {','.join(header)})")
     fcol, tcol = header.index("file"), header.index("frame_time")
-    files, times, last = [], [], None
+    files, times, lines, last = [], [], [], None
     for lineno, line in rows[1:]:
         r = _fields(line)
         if len(r) != len(header):
@@ -66,9 +67,10 @@ def read_frames_csv(path):
         last = (t, lineno)
         files.append(path.parent / r[fcol])
         times.append(t)
+        lines.append(lineno)
     if not files:
         raise FileFormatError(path, None, "no frames after the header")
-    return files, np.array(times)
+    return (files, np.array(times), lines) if with_lines else (files, np.array(times))
 
 
 def write_frames_csv(path, files, times, extra=None):

@@ -34,11 +34,13 @@ class PointPairs:
         return len(self.src)
 
 
-def read_length_table(path, columns, label_column=None):
+def read_length_table(path, columns, label_column=None, unique_labels=False):
     """Read a CSV of lengths: '#' comments, an optional ``# units: mm|m`` comment before the
     header, a header naming at least ``columns`` (any order, other columns ignored), and
     rows of numbers. Returns (values (N, len(columns)) in metres, labels list or None); the
-    labels are the ``label_column`` strings when the header has that column."""
+    labels are the ``label_column`` strings when the header has that column. With
+    ``unique_labels`` (labels that name things, e.g. model points) a label given twice is a
+    FileFormatError naming both lines."""
     units, body = "m", []
     for lineno, raw in enumerate(read_lines(path, "a CSV table"), 1):
         s = raw.strip()
@@ -62,7 +64,7 @@ def read_length_table(path, columns, label_column=None):
                               f"(expected {expected}, got {','.join(header)})")
     cols = [header.index(c) for c in columns]
     lcol = header.index(label_column) if label_column in header else None
-    values, labels = [], []
+    values, labels, first_line = [], [], {}
     scale = UNIT_SCALE[units]
     for lineno, raw in body[1:]:
         row = next(csv.reader([raw]))
@@ -75,6 +77,10 @@ def read_length_table(path, columns, label_column=None):
             label = row[lcol].strip()
             if not label:
                 raise FileFormatError(path, lineno, f"{label_column}: expected a label, got an empty field")
+            if unique_labels and label in first_line:
+                raise FileFormatError(path, lineno, f"{label_column} {label!r} given twice (first on line "
+                                      f"{first_line[label]}): each {label_column} must be unique")
+            first_line.setdefault(label, lineno)
             labels.append(label)
     if not values:
         raise FileFormatError(path, None, "no data rows after the header")

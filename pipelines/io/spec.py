@@ -34,6 +34,8 @@ from .base import is_plain_name, read_text
 
 #: deepest nesting of mappings and sequences accepted in a YAML file
 MAX_DEPTH = 32
+#: most nodes a YAML file may hold once its aliases are expanded (a "billion laughs" guard)
+MAX_EXPANDED_NODES = 1_000_000
 _MISSING = object()
 
 
@@ -101,6 +103,52 @@ def _key_lines(path, node, lines, prefix, depth=0):
             _key_lines(path, v, lines, key, depth + 1)
 
 
+def _check_aliases(path, node, what):
+    """Refuse a node graph whose aliases expand beyond :data:`MAX_EXPANDED_NODES` nodes or
+    :data:`MAX_DEPTH` levels, or that refers to itself (``a: &a [*a]``).
+
+    Aliases make the composed graph share node objects, so the expanded size is computed once
+    per node (size = 1 + sum of the children's sizes), iteratively, without ever expanding."""
+    import yaml
+    size, depth, state = {}, {}, {}           # state: 1 = on the stack, 2 = done
+    literal = 0
+    stack = [(node, False)]
+    while stack:
+        n, children_done = stack.pop()
+        key = id(n)
+        kids = ()
+        if isinstance(n, yaml.SequenceNode):
+            kids = n.value
+        elif isinstance(n, yaml.MappingNode):
+            kids = [c for kv in n.value for c in kv]
+        if not children_done:
+            if state.get(key) == 2:
+                continue
+            if state.get(key) == 1:
+                raise FileFormatError(path, n.start_mark.line + 1,
+                                      f"a YAML alias refers to the node that holds it (recursive alias; expected {what})")
+            state[key] = 1
+            literal += 1
+            stack.append((n, True))
+            for c in kids:
+                st = state.get(id(c))
+                if st == 1:
+                    raise FileFormatError(path, c.start_mark.line + 1, "a YAML alias refers to the node that holds it "
+                                          f"(recursive alias; expected {what})")
+                if st is None:
+                    stack.append((c, False))
+            continue
+        state[key] = 2
+        size[key] = 1 + sum(size[id(c)] for c in kids)
+        depth[key] = (1 + max(depth[id(c)] for c in kids)) if kids else 0
+        if size[key] > MAX_EXPANDED_NODES and size[key] > literal:
+            raise FileFormatError(path, n.start_mark.line + 1, f"YAML aliases expand to more than "
+                                  f"{MAX_EXPANDED_NODES} nodes (a 'billion laughs' file?)")
+        if depth[key] > MAX_DEPTH:
+            raise FileFormatError(path, n.start_mark.line + 1, f"YAML aliases nest more than {MAX_DEPTH} "
+                                  f"levels deep (expected {what})")
+
+
 def load_yaml(path, what="YAML", with_lines=False):
     """Load one YAML document from a file (rules in the module docstring).
 
@@ -128,6 +176,7 @@ def load_yaml(path, what="YAML", with_lines=False):
             node = loader.get_single_node()
             lines = {}
             if node is not None:
+                _check_aliases(path, node, what)
                 _key_lines(path, node, lines, "")
             doc = loader.construct_document(node) if node is not None else None
         finally:

@@ -67,7 +67,8 @@ def digitize_points(pointer_times, T_tracker_pointer, tip, ref_times=None, T_tra
 
 def read_windows(path):
     """Time windows CSV: header ``t_start,t_end`` (seconds, tracker clock) and optionally
-    ``name``; '#' comments. Returns a list of (name or None, t_start, t_end). Errors name the line."""
+    ``name`` (each name at most once); '#' comments. Returns a list of (name or None, t_start,
+    t_end). Errors name the line."""
     import csv
     from ..errors import FileFormatError
     from ..io import read_lines
@@ -79,7 +80,7 @@ def read_windows(path):
         raise FileFormatError(path, rows[0][0], f"header must name t_start and t_end (and optionally name), got {','.join(header)}")
     a, b = header.index("t_start"), header.index("t_end")
     c = header.index("name") if "name" in header else None
-    out = []
+    out, first_line = [], {}
     for lineno, text in rows[1:]:
         f = [x.strip() for x in next(csv.reader([text]))]
         if len(f) != len(header):
@@ -90,7 +91,13 @@ def read_windows(path):
             raise FileFormatError(path, lineno, f"t_start/t_end: expected numbers, got {f[a]!r}, {f[b]!r}") from None
         if not t1 > t0:
             raise FileFormatError(path, lineno, f"t_end {t1} must be after t_start {t0}")
-        out.append((f[c] if c is not None else None, t0, t1))
+        name = f[c] if c is not None else None
+        if name:
+            if name in first_line:
+                raise FileFormatError(path, lineno, f"name {name!r} given twice (first on line {first_line[name]}): "
+                                      "each window names one landmark")
+            first_line[name] = lineno
+        out.append((name, t0, t1))
     if not out:
         raise FileFormatError(path, None, "no windows after the header")
     return out
@@ -100,7 +107,7 @@ def _read_named_points(path):
     """name → (3,) m from a CSV with ``name,x,y,z`` (``# units:`` as :func:`pipelines.io.read_points`)."""
     from ..errors import FileFormatError
     from ..io import read_length_table
-    P, names = read_length_table(path, ("x", "y", "z"), "name")
+    P, names = read_length_table(path, ("x", "y", "z"), "name", unique_labels=True)
     if names is None:
         raise FileFormatError(path, None, "expected a 'name' column (name,x,y,z) to pair the landmarks by name")
     return dict(zip(names, P))

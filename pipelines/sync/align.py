@@ -291,19 +291,32 @@ def sync_estimate(tracker_path, video_path, max_offset_s=0.5, plot_path=None, ou
     :func:`read_tracker_tum`) and the video pose TUM (strict), run :func:`estimate_time_offset`
     (``kwargs`` go to it), write its plot to ``plot_path`` and, if ``out_path`` is given, a YAML
     with ``offset_s``, ``offset_std_s`` (null when unknown), ``peak_correlation``, ``overlap_s`` and the inputs.
+    An output path that is a directory is refused before anything is written; the YAML is
+    written before the plot and removed again if the plot cannot be written.
     Returns :class:`OffsetEstimate`."""
+    from pathlib import Path
+    from ..errors import FileFormatError
+    from ..io import atomic_write
+    for p in (out_path, plot_path):                  # refuse an output in the way before writing either
+        if p is not None and Path(p).is_dir():
+            raise FileFormatError(p, None, "cannot write: is a directory, expected a file")
     tracker = read_tracker_tum(tracker_path)
     video = read_tum(video_path)
     est = estimate_time_offset(tracker.times, tracker.T, video.times, video.T, max_offset_s=max_offset_s, **kwargs)
-    if plot_path is not None:
-        est.plot(plot_path)
-    if out_path is not None:
+    new_yaml = out_path is not None and not Path(out_path).exists()
+    if out_path is not None:                          # the result first, the picture of it second
         import yaml
-        from ..io import atomic_write
         std = float(est.offset_std_s)
         doc = {"offset_s": float(est.offset_s), "offset_std_s": std if np.isfinite(std) else None,
                "peak_correlation": float(est.peak_correlation), "overlap_s": float(est.overlap_s),
                "meaning": "the tracker pose for a frame stamped t is the one at t + offset_s",
                "tracker": str(tracker_path), "video": str(video_path)}
         atomic_write(out_path, yaml.safe_dump(doc, sort_keys=False))
+    if plot_path is not None:
+        try:
+            est.plot(plot_path)
+        except BaseException:                         # no half result: the YAML goes too
+            if new_yaml:
+                Path(out_path).unlink(missing_ok=True)
+            raise
     return est

@@ -138,9 +138,41 @@ def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=Fals
     ``split``, two per input frame at the field times (:func:`split_fields`; the field period
     is half the source's frame period). Returns a :class:`DeinterlaceRun`.
     """
+    from pathlib import Path
+
+    out = Path(out_dir)
+    existed = {d: d.exists() for d in (out, out / "frames", out / "interlace.csv", out / "frames.csv")}
+    rows, written = [], []
+    try:
+        return _deinterlace_frames(source, out, rows, written, keep, split, detect_only, topic, fps, start, top_first,
+                                   threshold, min_fraction, progress, warn)
+    except BaseException:                       # a refused input leaves nothing behind
+        for path, *_ in written:
+            Path(path).unlink(missing_ok=True)
+        for f in (out / "interlace.csv", out / "frames.csv"):
+            if not existed[f]:
+                f.unlink(missing_ok=True)
+        for d in (out / "frames", out):
+            if not existed[d] and d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        raise
+
+
+def _check_frame_size(fr, first):
+    """VideoError when frame ``fr`` differs in size or channels from the ``first`` frame."""
+    shape, want = fr.image.shape, first.image.shape
+    if shape != want:
+        def size(sh):
+            return f"{sh[1]}×{sh[0]} px" + (f", {sh[2]} channels" if len(sh) > 2 else ", 1 channel")
+        raise VideoError(f"{fr.label()}: frame {fr.index} is {size(shape)}, but the first frame ({first.label()}) is "
+                         f"{size(want)}: every frame of a video must have one size")
+
+
+def _deinterlace_frames(source, out, rows, written, keep, split, detect_only, topic, fps, start, top_first, threshold,
+                        min_fraction, progress, warn):
+    """The body of :func:`deinterlace_video`; ``rows`` and ``written`` are filled as it goes."""
     import csv
     import io as _io
-    from pathlib import Path
 
     import cv2
     from tqdm import tqdm
@@ -148,11 +180,12 @@ def deinterlace_video(source, out_dir, keep="top", split=False, detect_only=Fals
     from ..io import atomic_write
     from .sources import iter_frames
 
-    out = Path(out_dir)
-    rows, written = [], []
     fields = ("top", "bottom") if top_first else ("bottom", "top")
+    first = None
     for fr in tqdm(iter_frames(source, topic=topic, fps=fps, warn=warn, start=start), desc="deinterlace", unit="frame",
                    disable=not progress):
+        first = first or fr
+        _check_frame_size(fr, first)
         ratio = comb_ratio(fr.image)
         rows.append((fr.index, fr.name, fr.time, ratio, ratio > threshold))
         if detect_only:

@@ -23,6 +23,11 @@ class Frame:
     image: np.ndarray
     name: str
     fps: float
+    path: Path = None
+
+    def label(self):
+        """The frame for messages: its image file when it has one, else its name."""
+        return str(self.path) if self.path is not None else self.name
 
 
 def frame_clock(index, fps, start=None):
@@ -57,7 +62,7 @@ def iter_frames(source, topic=None, fps=None, warn=print, start=None):
             if img is None:
                 warn(f"warning: {p}: unreadable image, skipped")
                 continue
-            yield Frame(i, float(frame_clock(i, rate, start)), img, p.stem, rate)
+            yield Frame(i, float(frame_clock(i, rate, start)), img, p.stem, rate, path=p)
     elif source.suffix == ".bag":
         if not topic:
             raise VideoError(f"{source}: a bag needs --topic (the image topic to read)")
