@@ -305,7 +305,10 @@ def _dataset_verify(args):
     from .dataset.tools import verify_dataset
     rep = verify_dataset(args.path)
     print(rep)
-    return 0 if rep.ok else 2
+    if not rep.ok:
+        print(f"ambfpp: error: {rep.error_line()}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def _dataset_export_bop(args):
@@ -593,15 +596,17 @@ def build_parser():
 
 
 def _naming_inputs(e, args):
-    """The message of ``e``, led by the command's input files when it names none of them (an
-    algorithm's error, e.g. collinear points or too few poses, says what is wrong, not where)."""
+    """The message of ``e``, led by the command's input files when it names none of the command's
+    paths (an algorithm's error, e.g. collinear points or too few poses, says what is wrong, not
+    where)."""
     from .errors import FileFormatError
     text = str(e)
     if isinstance(e, FileFormatError):
         return text
     ins = list(dict.fromkeys(v for d, val in vars(args).items() if d not in OUTPUT_DESTS and d != "func"
                              for v in _paths(val) if Path(v).is_file() or Path(v).is_dir()))
-    if not ins or any(v in text or str(Path(v).resolve()) in text for v in ins):
+    named = ins + [v for d in OUTPUT_DESTS for v in _paths(getattr(args, d, None))]
+    if not ins or any(v in text or str(Path(v).resolve()) in text for v in named):
         return text
     return f"{', '.join(ins)}: {text}"
 

@@ -3,6 +3,7 @@ shards) and export_bop (BOP-scenewise keys, millimetres, depth_scale, masks)."""
 
 import json
 import shutil
+from pathlib import Path
 
 import cv2
 import h5py
@@ -170,3 +171,175 @@ def test_export_bop_layout_units_and_masks(packaged, tmp_path):
         export_bop(packaged["gzip"], tmp_path / "x", depth_scale=0.001)
     with pytest.raises(DatasetError, match="no camera 'middle'"):
         export_bop(packaged["gzip"], tmp_path / "x", camera_key="middle")
+
+
+# --------------------------------------------------------------------------- bad inputs (fuzz faults)
+from pipelines.errors import FileFormatError  # noqa: E402
+
+
+def _edited(src, dst, edit):
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        edit(f)
+    return dst
+
+
+def _set(name, fn):
+    def edit(f):
+        a = f[name][()]
+        f[name][...] = fn(a)
+    return edit
+
+
+def _nan_first(a):
+    a = a.astype(np.float64) if a.dtype.kind != "f" else a.copy()
+    a[0] = np.nan
+    return a
+
+
+BROKEN = {
+    "T-nan": (_set("cameras/left/objects/phantom/T_cam_obj", _nan_first), "/cameras/left/objects/phantom/T_cam_obj"),
+    "depth-nan": (_set("cameras/left/depth", _nan_first), "/cameras/left/depth"),
+    "time-nan": (_set("cameras/left/time", _nan_first), "/cameras/left/time"),
+    "quat-zero": (_set("cameras/left/objects/phantom/quaternion_xyzw", lambda q: np.where(np.arange(len(q))[:, None] == 0,
+                                                                                          0.0, q)),
+                  "/cameras/left/objects/phantom/quaternion_xyzw"),
+    "T-scaled": (_set("cameras/left/objects/phantom/T_cam_obj",
+                      lambda T: np.concatenate([T[:1] * np.diag([2, 2, 2, 1.0]), T[1:]])),
+                 "/cameras/left/objects/phantom/T_cam_obj"),
+    "rgb-shape": (lambda f: (f["cameras/left"].__delitem__("rgb"),
+                             f["cameras/left"].create_dataset("rgb", data=np.zeros((6, 10, 10, 3), np.uint8))),
+                  "/cameras/left/rgb"),
+    "incomplete": (lambda f: f.attrs.__setitem__("complete", False), "/"),
+    "K-nan": (lambda f: f["cameras/left"].attrs.__setitem__("K", np.full((3, 3), np.nan)), "/cameras/left"),
+    "mask-undeclared": (_set("cameras/left/mask", lambda m: np.where(np.arange(len(m))[:, None, None] == 0, 9, m)),
+                        "/cameras/left/mask"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_export_refuses_what_verify_refuses(packaged, tmp_path, case):
+    edit, dataset = BROKEN[case]
+    bad = _edited(packaged["gzip"], tmp_path / "bad.h5", edit)
+    rep = verify_dataset(bad)
+    assert not rep.ok and rep.problems[0].dataset == dataset, str(rep)
+    assert rep.error_line().startswith(f"{bad}: {dataset}") and "\n" not in rep.error_line()
+    out = tmp_path / "bop"
+    with pytest.raises(DatasetError) as e:
+        export_bop(bad, out)
+    msg = str(e.value)
+    assert str(bad) in msg and dataset in msg and "\n" not in msg
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["bad.h5"]
+
+
+def test_export_refuses_a_master_with_a_missing_shard(session_path, tmp_path):
+    r = package_session(session_path, tmp_path / "s.h5", shard_frames=4, labels=sphere_labels, progress=False)
+    r.shards[1].unlink()
+    with pytest.raises(DatasetError, match="shard file\\(s\\) s-00001.h5 missing"):
+        export_bop(r.path, tmp_path / "bop")
+    assert not (tmp_path / "bop").exists()
+
+
+def test_export_depth_scale_must_keep_the_depths(packaged, tmp_path):
+    out = tmp_path / "bop"
+    with pytest.raises(DatasetError, match="does not fit a uint16 PNG at depth_scale 1e-300"):
+        export_bop(packaged["gzip"], out, depth_scale=1e-300)
+    with pytest.raises(DatasetError, match="rounds to 0 \\(no surface\\)"):
+        export_bop(packaged["gzip"], out, depth_scale=1e300)
+    for bad in (0, -1, float("nan"), float("inf"), "x"):
+        with pytest.raises(DatasetError, match="depth_scale"):
+            export_bop(packaged["gzip"], out, depth_scale=bad)
+    assert not out.exists() and not list(tmp_path.iterdir())
+    res = export_bop(packaged["gzip"], out, camera_key="left", depth_scale=1.0)        # 1 mm: fine
+    depth = cv2.imread(str(res.scenes["left"] / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    assert depth.max() > 100
+
+
+@pytest.mark.parametrize("split", ["../../escape", "/tmp/ambfpp_abs_escape_bop", "", ".", "..", "a/b"])
+def test_export_split_must_be_a_plain_name(packaged, tmp_path, split):
+    work = tmp_path / "w" / "x"
+    work.mkdir(parents=True)
+    with pytest.raises(DatasetError, match="split: expected a plain folder name"):
+        export_bop(packaged["gzip"], work / "bop", split=split)
+    assert not list(tmp_path.rglob("*.json")) and not list((tmp_path / "w" / "x").iterdir())
+    assert not Path("/tmp/ambfpp_abs_escape_bop").exists()
+
+
+@pytest.mark.parametrize("missing", ["cameras/left/rgb", "cameras/left/mask", "cameras/left/objects",
+                                     "cameras/left/time", "cameras"])
+def test_a_missing_dataset_is_named_in_one_line(packaged, tmp_path, missing):
+    bad = _edited(packaged["gzip"], tmp_path / "bad.h5", lambda f: f.__delitem__(missing))
+    want = "/" + missing
+    for fn in (dataset_info, lambda p: export_bop(p, tmp_path / "bop")):
+        with pytest.raises(FileFormatError) as e:
+            fn(bad)
+        assert isinstance(e.value, DatasetError)
+        assert str(e.value).startswith(f"{bad}: {want}") and "missing" in str(e.value) and "\n" not in str(e.value)
+    assert not (tmp_path / "bop").exists()
+    rep = verify_dataset(bad)                         # verify lists it as a finding, no traceback
+    assert not rep.ok and any(p.dataset == want and "missing" in p.message for p in rep.problems), str(rep)
+    with pytest.raises(FileFormatError, match=want):
+        FrameDataset(bad, "left")
+
+
+def test_unreadable_files_raise_one_line_naming_the_file(session_path, tmp_path):
+    folder = tmp_path / "d.h5"
+    folder.mkdir()
+    for fn in (dataset_info, verify_dataset, lambda p: export_bop(p, tmp_path / "bop")):
+        with pytest.raises(DatasetError) as e:
+            fn(folder)
+        assert str(e.value) == f"{folder}: is a directory, expected an HDF5 training set (.h5)"
+        with pytest.raises(DatasetError, match="no such file"):
+            fn(tmp_path / "missing.h5")
+        (tmp_path / "text.h5").write_text("not hdf5\n")
+        with pytest.raises(DatasetError) as e:
+            fn(tmp_path / "text.h5")
+        assert str(e.value).startswith(f"{tmp_path / 'text.h5'}: cannot open as HDF5") and "\n" not in str(e.value)
+    r = package_session(session_path, tmp_path / "s.h5", shard_frames=4, labels=sphere_labels, progress=False)
+    data = r.shards[1].read_bytes()
+    r.shards[1].write_bytes(data[:3000])               # a truncated shard
+    for fn in (dataset_info, lambda p: export_bop(p, tmp_path / "bop")):
+        with pytest.raises(FileFormatError) as e:
+            fn(r.path)
+        assert str(e.value).startswith(f"{r.shards[1]}: shard of {r.path}: does not open as HDF5")
+        assert "\n" not in str(e.value)
+    rep = verify_dataset(r.path)
+    assert not rep.ok and rep.problems[0].file == "s-00001.h5"
+    assert not (tmp_path / "bop").exists()
+
+
+def test_a_damaged_chunk_leaves_no_export_and_an_earlier_export_intact(packaged, tmp_path):
+    out = tmp_path / "bop"
+    first = export_bop(packaged["gzip"], out, camera_key="left")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    bad = tmp_path / "bad.h5"
+    shutil.copy(packaged["gzip"], bad)
+    corrupt_chunk(bad, "/cameras/left/rgb", 3)
+    for target in (tmp_path / "new", out):
+        with pytest.raises(DatasetError) as e:
+            export_bop(bad, target, camera_key="left")
+        assert f"{bad}: /cameras/left/rgb frame 3" in str(e.value) and "\n" not in str(e.value)
+    assert not (tmp_path / "new").exists()
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before     # untouched, no staging left
+    assert sorted(p.name for p in out.iterdir()) == ["ambfpp_export.json", "camera.json", "train"]
+    # a new export into the folder replaces that scene whole and keeps the other splits
+    export_bop(packaged["gzip"], out, camera_key="left", split="test")
+    again = export_bop(packaged["gzip"], out, camera_key="left", image_format="jpg")
+    scene = again.scenes["left"]
+    assert scene == first.scenes["left"] and not list((scene / "rgb").glob("*.png"))
+    assert len(list((scene / "rgb").glob("*.jpg"))) == 6 and (out / "test" / "000001" / "scene_gt.json").exists()
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_the_export_writes_nothing_when_a_chunk_fails_after_verify(packaged, tmp_path, monkeypatch):
+    from pipelines.dataset import tools
+    real = tools._export_camera
+
+    def failing(f, key, scene_dir, *a):
+        real(f, key, scene_dir, *a)
+        raise OSError(5, "Input/output error")      # a read error half-way (h5py raises OSError)
+    monkeypatch.setattr(tools, "_export_camera", failing)
+    with pytest.raises(FileFormatError) as e:
+        export_bop(packaged["gzip"], tmp_path / "a" / "bop")
+    assert str(e.value).startswith(f"{packaged['gzip']}: cannot read") and "\n" not in str(e.value)
+    assert not (tmp_path / "a").exists()

@@ -252,7 +252,27 @@ def test_bad_arguments_and_labels_are_named(session_path, tmp_path):
     with pytest.raises(DatasetError, match="stopped after frame 2"):
         package_session(session_path, tmp_path / "z.h5", labels=short, progress=False)
     assert not (tmp_path / "y.h5").exists() and not (tmp_path / "z.h5").exists()
-    assert (tmp_path / "z.h5.partial").exists()     # kept, resumable
+    # an input error (labels that stop, a bad frame) leaves nothing at the output path
+    assert not (tmp_path / "z.h5.partial").exists() and not (tmp_path / "y.h5.partial").exists()
+
+
+def test_an_interrupted_run_keeps_its_partial_file_and_resumes(session_path, tmp_path):
+    def interrupted(session, key):                  # Ctrl-C after 3 frames: not an input error
+        for k, i, fl in sphere_labels(session, key):
+            if i == 3:
+                raise KeyboardInterrupt
+            yield k, i, fl
+    interrupted.labels_source = "sphere"
+    sphere = lambda session, key: sphere_labels(session, key)      # noqa: E731
+    sphere.labels_source = "sphere"
+    out = tmp_path / "i.h5"
+    with pytest.raises(KeyboardInterrupt):
+        package_session(session_path, out, labels=interrupted, progress=False, checkpoint_frames=1)
+    assert not out.exists() and out.with_name("i.h5.partial").exists()
+    with h5py.File(out.with_name("i.h5.partial"), "r") as f:
+        assert int(f["cameras/left"].attrs["frames_done"]) == 3
+    r = package_session(session_path, out, labels=sphere, resume=True, progress=False)
+    assert r.resumed_from["left"] == 3 and verify_dataset(r.path).ok
 
 
 def test_real_renderer_round_trip(tmp_path):

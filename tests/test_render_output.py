@@ -131,3 +131,146 @@ def test_write_overlays_png_and_video(toy, tmp_path):
     assert n == 2
     with pytest.raises(RenderError, match="every: expected a positive integer"):
         write_overlays(toy[0], tmp_path, every=0)
+
+
+# --------------------------------------------------------------------------- bad frame images and meshes
+import shutil  # noqa: E402
+
+from pipelines.errors import AmbfppError, FileFormatError  # noqa: E402
+from pipelines.render import check_inputs, session_labels  # noqa: E402
+
+
+def _break_missing(root):
+    (root / "left" / "f001.png").unlink()
+    return root / "left" / "f001.png", "no such frame image"
+
+
+def _break_truncated(root):
+    p = root / "left" / "f001.png"
+    p.write_bytes(p.read_bytes()[:2000])
+    return p, "cut short"
+
+
+def _break_empty(root):
+    p = root / "left" / "f001.png"
+    p.write_bytes(b"")
+    return p, "empty"
+
+
+def _break_size(root):
+    for p in sorted((root / "left").glob("*.png")):
+        cv2.imwrite(str(p), np.zeros((240, 320, 3), np.uint8))
+    return root / "left" / "f000.png", "image is 320×240, the camera model says 640×480"
+
+
+def _break_not_an_image(root):
+    csv = root / "left" / "frames.csv"
+    text = csv.read_text().replace("f001.png", str(root / "notes.txt"))
+    (root / "notes.txt").write_text("root:x:0:0:root:/root:/bin/bash\n")
+    csv.write_text(text)
+    return root / "notes.txt", "not a readable image"
+
+
+def _break_16bit(root):
+    p = root / "left" / "f001.png"
+    cv2.imwrite(str(p), np.zeros((480, 640), np.uint16))
+    return p, "expected an 8-bit image"
+
+
+def _break_jpeg_truncated(root):
+    csv = root / "left" / "frames.csv"
+    img = cv2.imread(str(root / "left" / "f001.png"))
+    ok, buf = cv2.imencode(".jpg", img)
+    (root / "left" / "f001.jpg").write_bytes(buf.tobytes()[: len(buf) // 2])
+    csv.write_text(csv.read_text().replace("f001.png", "f001.jpg"))
+    return root / "left" / "f001.jpg", "JPEG cut short"
+
+
+def _break_middle(root):
+    p = root / "left" / "f001.png"
+    data = bytearray(p.read_bytes())
+    data[200:4000] = bytes(3800)                      # header and IEND intact, the pixels damaged
+    p.write_bytes(bytes(data))
+    return p, "damaged: CRC mismatch"
+
+
+BAD_FRAMES = {"damaged-middle": _break_middle, "missing": _break_missing, "truncated": _break_truncated, "empty": _break_empty, "size": _break_size,
+              "not-an-image": _break_not_an_image, "16-bit": _break_16bit, "jpeg-truncated": _break_jpeg_truncated}
+
+
+@pytest.fixture
+def broken_toy(toy, tmp_path):
+    def make(breaker):
+        root = tmp_path / "toy"
+        shutil.copytree(toy[0].parent, root)
+        bad, expect = breaker(root)
+        return root / "session.yaml", bad, expect
+    return make
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FRAMES))
+def test_render_and_package_refuse_the_same_bad_frame_images(broken_toy, tmp_path, case):
+    from pipelines.dataset import package_session
+    session, bad, expect = broken_toy(BAD_FRAMES[case])
+    errors = []
+    with pytest.raises(FileFormatError) as e:
+        render_to_folder(session, tmp_path / "labels", backend="raycast", progress=False)
+    errors.append(str(e.value))
+    assert not (tmp_path / "labels").exists()
+    with pytest.raises(AmbfppError) as e:
+        package_session(session, tmp_path / "t.h5", labels=session_labels("raycast"), progress=False)
+    errors.append(str(e.value))
+    assert not (tmp_path / "t.h5").exists() and not (tmp_path / "t.h5.partial").exists()
+    for msg in errors:
+        assert msg.startswith(f"{bad}:") and expect in msg and "\n" not in msg
+    assert errors[0] == errors[1]                  # one check, shared
+
+
+def test_a_good_jpeg_session_passes_the_check(toy, tmp_path):
+    root = tmp_path / "toy"
+    shutil.copytree(toy[0].parent, root)
+    csv = root / "left" / "frames.csv"
+    for p in sorted((root / "left").glob("*.png")):
+        cv2.imwrite(str(p.with_suffix(".jpg")), cv2.imread(str(p)))
+    csv.write_text(csv.read_text().replace(".png", ".jpg"))
+    meshes = check_inputs(read_session(root / "session.yaml"))
+    assert len(meshes) == 2 and all(len(F) > 0 for _, F in meshes)
+
+
+@pytest.mark.parametrize("content,expect", [(b"", "mesh file is empty"), (b"garbage " * 50, "no triangles read")])
+def test_package_refuses_a_bad_mesh_before_the_partial_file(toy, tmp_path, content, expect):
+    from pipelines.dataset import package_session
+    root = tmp_path / "toy"
+    shutil.copytree(toy[0].parent, root)
+    (root / "meshes" / "drill.stl").write_bytes(content)
+    seen = []
+
+    def watching(session, key):                     # never called: the check comes first
+        seen.append(key)
+        return iter(())
+    lab = session_labels("raycast")
+    watching.check, watching.labels_source = lab.check, "raycast"
+    with pytest.raises(FileFormatError, match=expect) as e:
+        package_session(root / "session.yaml", tmp_path / "t.h5", labels=watching, progress=False)
+    assert str(e.value).startswith(str(root / "meshes" / "drill.stl")) and not seen
+    assert not list(tmp_path.glob("t.h5*"))
+    with pytest.raises(FileFormatError, match=expect):
+        render_to_folder(root / "session.yaml", tmp_path / "labels", backend="raycast", progress=False)
+    assert not (tmp_path / "labels").exists()
+
+
+def test_package_without_a_check_removes_its_partial_file_on_a_bad_image(toy, tmp_path):
+    from pipelines.dataset import package_session
+    from pipelines.render import render_session as rs
+    root = tmp_path / "toy"
+    shutil.copytree(toy[0].parent, root)
+    p = root / "left" / "f002.png"
+    data = bytearray(p.read_bytes())
+    data[200:4000] = bytes(3800)                      # header and end marker intact, the pixels damaged
+    p.write_bytes(bytes(data))
+
+    def plain(session, key):                          # a labels source without check()
+        return rs(session, key, backend="raycast", progress=False)
+    with pytest.raises(AmbfppError, match="f002.png"):
+        package_session(root / "session.yaml", tmp_path / "t.h5", labels=plain, progress=False, checkpoint_frames=1)
+    assert not list(tmp_path.glob("t.h5*"))

@@ -13,13 +13,15 @@ handed to ``multiprocessing`` workers or a PyTorch ``DataLoader`` with ``num_wor
 pickling it keeps the path and the options, never the h5py handle.
 """
 
+import contextlib
 import json
 import operator
 import os
+from pathlib import Path
 
 import h5py
 
-from ..errors import DatasetError
+from ..errors import DatasetError, FileFormatError
 from .layout import FRAME_DATASETS, IMAGE_DATASETS, OBJECT_DATASETS, SCHEMA, SCHEMA_VERSION, root_attrs_json
 
 FRAME_FIELDS = tuple(FRAME_DATASETS)
@@ -29,18 +31,146 @@ OBJECT_FIELDS = tuple(OBJECT_DATASETS)
 #: root attributes every training set carries (the writer sets them before the first frame)
 REQUIRED_ROOT_ATTRS = ("units", "conventions", "objects", "cameras", "compression")
 JSON_ROOT_ATTRS = REQUIRED_ROOT_ATTRS
+#: attributes every camera group carries
+CAMERA_ATTRS = ("K", "distortion", "distortion_model", "image_size", "rectified")
+#: attributes every object group carries
+OBJECT_ATTRS = ("id", "keypoint_names")
 
 
-def open_training_set(path, mode="r"):
+class TrainingSetError(FileFormatError, DatasetError):
+    """A training set file that does not follow its layout or does not read (a missing dataset, a
+    damaged chunk, a missing or unreadable shard): a :class:`FileFormatError` naming the .h5 file
+    (and the dataset), and a :class:`DatasetError`."""
+
+    def __init__(self, path, message):
+        super().__init__(path, None, message)
+
+
+def one_line(e):
+    """An exception's message on one line (h5py's messages hold newlines)."""
+    return " ".join(str(e).split())
+
+
+@contextlib.contextmanager
+def h5_errors(path, what="read"):
+    """Turn the errors h5py raises while reading ``path`` (OSError for a damaged chunk or a
+    truncated shard, KeyError for a missing object, RuntimeError) into one-line
+    :class:`TrainingSetError` naming the file; errors of ours pass unchanged."""
+    try:
+        yield
+    except DatasetError:
+        raise
+    except KeyError as e:
+        raise TrainingSetError(path, f"does not follow the training-set layout ({one_line(e.args[0] if e.args else e)})") from None
+    except (OSError, RuntimeError, ValueError, TypeError) as e:
+        raise TrainingSetError(path, f"cannot {what} ({one_line(e)})") from None
+
+
+def _is_group(node):
+    return isinstance(node, h5py.Group)
+
+
+def _is_dataset(node):
+    return isinstance(node, h5py.Dataset)
+
+
+def structure_problems(f):
+    """[(object path, what is wrong)] of the groups, datasets and attributes the layout
+    (:mod:`pipelines.dataset.layout`) requires and that an open training set ``f`` lacks:
+    ``/cameras`` and a group per camera of the root attribute ``cameras``, their attributes,
+    every per-frame dataset and the ``objects`` groups with theirs. Shapes and contents are
+    :func:`pipelines.dataset.verify_dataset`'s."""
+    out = []
+    try:
+        cameras = root_attrs_json(f.attrs, "cameras")
+    except (KeyError, ValueError, TypeError):
+        return [("/", "root attribute cameras missing or not JSON")]
+    if not isinstance(cameras, list) or not all(isinstance(c, str) for c in cameras):
+        return [("/", f"root attribute cameras: expected a JSON list of camera names, got {cameras!r}")]
+    if not _is_group(f.get("cameras")):
+        return [("/cameras", "group missing (expected one group per camera)")]
+    for key in cameras:
+        base = f"/cameras/{key}"
+        g = f["cameras"].get(key)
+        if not _is_group(g):
+            out.append((base, "camera group missing"))
+            continue
+        missing = [a for a in CAMERA_ATTRS if a not in g.attrs]
+        if missing:
+            out.append((base, f"attribute(s) {', '.join(missing)} missing"))
+        for name in FRAME_DATASETS:
+            if not _is_dataset(g.get(name)):
+                out.append((f"{base}/{name}", "dataset missing"))
+        objects = g.get("objects")
+        if not _is_group(objects):
+            out.append((f"{base}/objects", "group missing (expected one group per object)"))
+            continue
+        for oname in objects:
+            og = objects[oname]
+            if not _is_group(og):
+                out.append((f"{base}/objects/{oname}", "expected a group"))
+                continue
+            missing = [a for a in OBJECT_ATTRS if a not in og.attrs]
+            if missing:
+                out.append((f"{base}/objects/{oname}", f"attribute(s) {', '.join(missing)} missing"))
+            else:
+                try:
+                    kp = json.loads(_text(og.attrs["keypoint_names"]))
+                    int(og.attrs["id"])
+                    if not isinstance(kp, list):
+                        raise ValueError("not a list")
+                except (ValueError, TypeError) as e:
+                    out.append((f"{base}/objects/{oname}", f"attributes id / keypoint_names do not decode ({e})"))
+            for name in OBJECT_DATASETS:
+                if not _is_dataset(og.get(name)):
+                    out.append((f"{base}/objects/{oname}/{name}", "dataset missing"))
+    return out
+
+
+def shard_problems(f, path):
+    """[(shard file name, what is wrong)] of a master file's shards (none for a single file):
+    each must exist beside the master and open as HDF5 (HDF5 reads the frames of a missing
+    shard as fill values, and fails on a truncated one only when they are read)."""
+    if "shards" not in f.attrs:
+        return []
+    folder = os.path.dirname(os.path.abspath(os.fspath(path)))
+    out = []
+    for name in root_attrs_json(f.attrs, "shards"):
+        sp = os.path.join(folder, str(name))
+        if not os.path.isfile(sp):
+            out.append((name, "missing"))
+            continue
+        try:
+            h5py.File(sp, "r").close()
+        except (OSError, ValueError) as e:
+            out.append((name, f"does not open as HDF5 ({one_line(e)})"))
+    return out
+
+
+def _open_h5(path, mode):
+    p = os.fspath(path)
+    if mode == "r":
+        if os.path.isdir(p):
+            raise TrainingSetError(path, "is a directory, expected an HDF5 training set (.h5)")
+        if not os.path.exists(p):
+            raise TrainingSetError(path, "no such file")
+    try:
+        return h5py.File(path, mode)
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"{path}: cannot open as HDF5 ({one_line(e)})") from None
+
+
+def open_training_set(path, mode="r", check=True):
     """Open a training set with h5py after checking that it is one (root attribute ``schema``)
     of a version this code reads; imports ``hdf5plugin`` first when the file's
     ``requires_hdf5plugin`` attribute is set. Returns the open ``h5py.File``; raises
     DatasetError for a missing, foreign or too new file, one without the root attributes every
-    training set carries (:data:`REQUIRED_ROOT_ATTRS`, JSON), or a missing hdf5plugin."""
-    try:
-        f = h5py.File(path, mode)
-    except (OSError, ValueError) as e:
-        raise DatasetError(f"{path}: cannot open as HDF5 ({e})") from None
+    training set carries (:data:`REQUIRED_ROOT_ATTRS`, JSON), or a missing hdf5plugin.
+    check: also require the groups, datasets and attributes of the layout
+    (:func:`structure_problems`) and, for a master, every shard beside it, readable
+    (:func:`shard_problems`); the first fault raises :class:`TrainingSetError` naming the file and
+    the dataset (or the shard). One line in every case."""
+    f = _open_h5(path, mode)
     try:
         schema = f.attrs.get("schema")
         if isinstance(schema, bytes):
@@ -68,6 +198,20 @@ def open_training_set(path, mode="r"):
             except ImportError:
                 raise DatasetError(f"{path}: compressed with {name}, which needs the hdf5plugin package "
                                    "(pip install hdf5plugin)") from None
+        if check:
+            with h5_errors(path):
+                problems = structure_problems(f)
+                if problems:
+                    where, what = problems[0]
+                    more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+                    raise TrainingSetError(path, f"{where}: {what}{more}")
+                shards = shard_problems(f, path)
+                missing = [s for s, why in shards if why == "missing"]
+                if missing:
+                    raise DatasetError(f"{path}: shard file(s) {', '.join(missing)} missing (expected beside it)")
+                if shards:
+                    name, why = shards[0]
+                    raise TrainingSetError(Path(path).parent / name, f"shard of {path}: {why}")
     except BaseException:
         f.close()
         raise
@@ -111,12 +255,9 @@ class FrameDataset:
         self.fields = fields
         self.transform = transform
         self._file = self._pid = None
-        with open_training_set(self.path) as f:
-            if "shards" in f.attrs:             # HDF5 would read a missing shard as fill values
-                folder = os.path.dirname(os.path.abspath(self.path))
-                missing = [s for s in root_attrs_json(f.attrs, "shards") if not os.path.exists(os.path.join(folder, s))]
-                if missing:
-                    raise DatasetError(f"{self.path}: shard file(s) {', '.join(missing)} missing (expected beside it)")
+        with open_training_set(self.path) as f, h5_errors(self.path):
+            # open_training_set checks the layout and that every shard is there (HDF5 would read
+            # a missing shard as fill values)
             cameras = list(f["cameras"]) if "cameras" in f else []
             if self.camera not in cameras:
                 raise DatasetError(f"{self.path}: no camera {self.camera!r} (cameras: {', '.join(cameras) or 'none'})")
@@ -151,7 +292,7 @@ class FrameDataset:
     # ------------------------------------------------------------------ per-process handle
     def _open(self):
         """Open the file in this process (once) and read the small per-frame datasets."""
-        f = open_training_set(self.path)
+        f = open_training_set(self.path, check=False)          # checked in __init__
         g = f["cameras"][self.camera]
         frame = [k for k in self.fields if k in FRAME_DATASETS]
         obj = [k for k in self.fields if k in OBJECT_DATASETS]

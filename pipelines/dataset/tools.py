@@ -11,6 +11,10 @@ bop_toolkit's docs/bop_datasets_format.md, BOP-scenewise): per scene ``scene_cam
 """
 
 import json
+import math
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,7 +23,7 @@ import numpy as np
 
 from ..errors import DatasetError
 from . import layout as L
-from .loader import open_training_set
+from .loader import TrainingSetError, h5_errors, one_line, open_training_set, structure_problems
 
 #: tolerances of verify_dataset
 ROTATION_TOL = 1e-6
@@ -76,7 +80,7 @@ def dataset_info(path):
     ids, stereo, and per camera the frame count, intrinsics, per-object presence and every
     dataset's shape, dtype, chunks and size on disk."""
     path = Path(path)
-    with open_training_set(path) as f:
+    with open_training_set(path) as f, h5_errors(path):
         a = f.attrs
         comp = L.root_attrs_json(a, "compression")
         files = _files_of(f, path)
@@ -159,10 +163,28 @@ class VerifyReport:
     n_frames: dict = field(default_factory=dict)
     chunks_read: int = 0
     bytes_read: int = 0
+    #: {camera: (smallest depth > 0, largest depth)} in metres over the frames read (inf, 0 when
+    #: no pixel has a surface)
+    depth_range: dict = field(default_factory=dict)
 
     @property
     def ok(self):
         return not self.problems
+
+    def error_line(self):
+        """One line for a broken file ('' when ok): the file, how many problems and the first
+        (file, dataset, frame, what), e.g. for the CLI's stderr while the full list goes to stdout."""
+        if self.ok:
+            return ""
+        p = self.problems[0]
+        where = p.dataset if p.file == self.path.name else f"shard {p.file}:{p.dataset}"
+        frame = f" frame {p.frame}" if p.frame is not None else ""
+        more = f" (and {len(self.problems) - 1} more problem(s))" if len(self.problems) > 1 else ""
+        return f"{self.path}: {where}{frame}: {p.message}{more}"
+
+    def _depth(self, key, lo, hi):
+        a, b = self.depth_range.get(key, (math.inf, 0.0))
+        self.depth_range[key] = (min(a, lo), max(b, hi))
 
     def add(self, file, dataset, frame, message):
         self.problems.append(Problem(str(file), dataset, frame, message))
@@ -295,6 +317,7 @@ def _verify_camera(report, file, f, key, ids):
     declared = np.zeros(65536, bool)
     declared[[0, *ids]] = True
     depth_bad, mask_bad, count_bad = (np.zeros(n, bool) for _ in range(3))
+    report._depth(key, math.inf, 0.0)
     absent_seen = {o: np.zeros(n, bool) for o in present}
     for i in range(n):
         frame = {}
@@ -309,6 +332,9 @@ def _verify_camera(report, file, f, key, ids):
         if "depth" in frame:
             d = frame["depth"]
             depth_bad[i] = not (np.isfinite(d).all() and (d >= 0).all())
+            surface = d[np.isfinite(d) & (d > 0)]
+            if surface.size:
+                report._depth(key, float(surface.min()), float(surface.max()))
         if "mask" in frame:
             counts = np.bincount(frame["mask"].ravel(), minlength=65536)
             mask_bad[i] = bool((counts[~declared] > 0).any())
@@ -339,13 +365,28 @@ def _verify_root(report, file, f):
     except (KeyError, ValueError) as e:
         report.add(file, "/", None, f"objects / cameras attributes do not decode ({e})")
         return [], []
+    if not isinstance(objects, dict) or not isinstance(cameras, list):
+        report.add(file, "/", None, "objects / cameras attributes: expected a JSON object and a JSON list")
+        return [], []
     ids = list(objects.values())
     if len(set(ids)) != len(ids) or not all(isinstance(i, int) and 1 <= i <= 65535 for i in ids):
         report.add(file, "/", None, f"object ids must be unique integers 1…65535, got {objects}")
-    missing = [c for c in cameras if c not in f.get("cameras", {})]
-    if missing:
-        report.add(file, "/cameras", None, f"camera group(s) {', '.join(missing)} missing")
-    return [c for c in cameras if c not in missing], [i for i in ids if isinstance(i, int) and 1 <= i <= 65535]
+    broken = set()
+    for where, what in structure_problems(f):      # missing groups, datasets, attributes
+        report.add(file, where, None, what)
+        parts = where.strip("/").split("/")
+        broken.update(cameras if len(parts) < 2 else [parts[1]])
+    return [c for c in cameras if c not in broken], [i for i in ids if isinstance(i, int) and 1 <= i <= 65535]
+
+
+def _verify_camera_safely(report, file, f, key, ids):
+    """_verify_camera, with what h5py raises on the way (an attribute that does not decode, a
+    damaged object header) reported as a problem of the camera instead of raised."""
+    try:
+        return _verify_camera(report, file, f, key, ids)
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as e:
+        report.add(file, f"/cameras/{key}", None, f"does not read ({one_line(e)})")
+        return f["cameras"][key]["time"].shape[0] if "time" in f["cameras"][key] else 0
 
 
 def _verify_master(report, path, f, cameras):
@@ -383,16 +424,14 @@ def verify_dataset(path):
     matching T_cam_obj; translation_m = T_cam_obj[:3, 3]; boxes inside the image or −1;
     visib_fract in [0, 1] and = px_count_visib / px_count_all; time finite and non-decreasing.
     A master is checked for virtual datasets whose shards exist and cover every frame, and each
-    shard is verified as a file.
+    shard is verified as a file. Missing groups, datasets and attributes are problems too
+    (that camera's contents are then not checked). A file that does not open as a training set
+    (missing, a directory, not HDF5, foreign schema) raises DatasetError: there is nothing to
+    check. The report also gives each camera's depth range (``depth_range``).
     """
     path = Path(path)
     report = VerifyReport(path)
-    try:
-        f = open_training_set(path)
-    except DatasetError as e:
-        report.add(path.name, "/", None, str(e))
-        return report
-    with f:
+    with open_training_set(path, check=False) as f, h5_errors(path):
         report.files.append(path)
         cameras, ids = _verify_root(report, path.name, f)
         shards = L.root_attrs_json(f.attrs, "shards") if "shards" in f.attrs else []
@@ -402,21 +441,25 @@ def verify_dataset(path):
                 report.n_frames[key] = f["cameras"][key]["time"].shape[0]
         else:
             for key in cameras:
-                report.n_frames[key] = _verify_camera(report, path.name, f, key, ids)
+                report.n_frames[key] = _verify_camera_safely(report, path.name, f, key, ids)
     for name in shards:
         sp = path.parent / name
         if not sp.exists():
             continue                         # reported by _verify_master
         try:
-            sf = open_training_set(sp)
+            sf = open_training_set(sp, check=False)
         except DatasetError as e:
             report.add(name, "/", None, str(e))
             continue
         with sf:
             report.files.append(sp)
-            s_cameras, s_ids = _verify_root(report, name, sf)
+            try:
+                s_cameras, s_ids = _verify_root(report, name, sf)
+            except (OSError, RuntimeError, KeyError, ValueError, TypeError) as e:
+                report.add(name, "/", None, f"does not read ({one_line(e)})")
+                continue
             for key in s_cameras:
-                _verify_camera(report, name, sf, key, ids)
+                _verify_camera_safely(report, name, sf, key, ids)
     return report
 
 
@@ -445,6 +488,34 @@ def _json_dump(path, doc):
     atomic_write(path, "{\n" + body + "\n}\n")
 
 
+def _depth_units(depth, depth_scale):
+    """Depth (m, float) in depth-PNG units of ``depth_scale`` mm, float64, before rounding."""
+    return np.asarray(depth, np.float64) * 1e3 / float(depth_scale)
+
+
+def _check_depth_scale(path, key, depth_range, depth_scale):
+    """DatasetError when the depths of camera ``key`` (``(smallest > 0, largest)`` in metres)
+    do not survive a uint16 PNG at ``depth_scale`` mm: the largest above 65535 units
+    (overflow), or the smallest surface rounding to 0 = no surface (underflow)."""
+    lo, hi = depth_range
+    if hi > 0 and not np.round(_depth_units(hi, depth_scale)) <= 65535:
+        raise DatasetError(f"{path}: camera {key}: depth up to {hi:.3f} m does not fit a uint16 PNG at depth_scale "
+                           f"{depth_scale:g} mm (max {65535 * depth_scale / 1e3:.4g} m); pass a larger depth_scale (--depth-scale)")
+    if math.isfinite(lo) and not np.round(_depth_units(lo, depth_scale)) >= 1:
+        raise DatasetError(f"{path}: camera {key}: depth down to {lo:.4g} m rounds to 0 (no surface) in a uint16 PNG "
+                           f"at depth_scale {depth_scale:g} mm; pass a smaller depth_scale (--depth-scale ≤ {lo * 1e3 / 0.5:.4g})")
+
+
+def _imwrite(path, image, params=()):
+    import cv2
+    try:
+        ok = cv2.imwrite(str(path), image, list(params))
+    except cv2.error as e:
+        raise DatasetError(f"{path}: cannot write ({one_line(e)})") from None
+    if not ok:
+        raise DatasetError(f"{path}: cannot write (disk full or not writable?)")
+
+
 def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
     import cv2
     g = f["cameras"][key]
@@ -459,13 +530,13 @@ def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
     ext = ".jpg" if image_format == "jpg" else ".png"
     for i in range(n):
         rgb, depth, mask = g["rgb"][i], g["depth"][i], g["mask"][i]
-        cv2.imwrite(str(scene_dir / "rgb" / f"{i:06d}{ext}"), np.ascontiguousarray(rgb[:, :, ::-1]),
-                    [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".jpg" else [])
-        d = np.where(np.isfinite(depth) & (depth > 0), depth, 0) * 1e3 / depth_scale
-        if d.max(initial=0) > 65535:
+        _imwrite(scene_dir / "rgb" / f"{i:06d}{ext}", np.ascontiguousarray(rgb[:, :, ::-1]),
+                 [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".jpg" else [])
+        d = np.round(_depth_units(np.where(np.isfinite(depth) & (depth > 0), depth, 0), depth_scale))
+        if not d.max(initial=0) <= 65535:          # checked on the whole file before: a guard
             raise DatasetError(f"camera {key} frame {i}: depth up to {depth.max():.3f} m does not fit a uint16 PNG at "
-                               f"depth_scale {depth_scale} mm; pass a larger depth_scale")
-        cv2.imwrite(str(scene_dir / "depth" / f"{i:06d}.png"), np.round(d).astype(np.uint16))
+                               f"depth_scale {depth_scale} mm; pass a larger depth_scale (--depth-scale)")
+        _imwrite(scene_dir / "depth" / f"{i:06d}.png", d.astype(np.uint16))
         scene_camera[str(i)] = {"cam_K": K.ravel().tolist(), "depth_scale": float(depth_scale)}
         gts, infos = [], []
         for oname, oid in objects.items():
@@ -477,8 +548,8 @@ def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
             infos.append({"bbox_obj": s["bbox_obj"][i].tolist(), "bbox_visib": s["bbox"][i].tolist(),
                           "px_count_all": int(s["px_count_all"][i]), "px_count_valid": int(s["px_count_all"][i]),
                           "px_count_visib": int(s["px_count_visib"][i]), "visib_fract": float(s["visib_fract"][i])})
-            cv2.imwrite(str(scene_dir / "mask_visib" / f"{i:06d}_{len(gts) - 1:06d}.png"),
-                        np.where(mask == oid, 255, 0).astype(np.uint8))
+            _imwrite(scene_dir / "mask_visib" / f"{i:06d}_{len(gts) - 1:06d}.png",
+                     np.where(mask == oid, 255, 0).astype(np.uint8))
         scene_gt[str(i)], scene_gt_info[str(i)] = gts, infos
         n_inst += len(gts)
     _json_dump(scene_dir / "scene_camera.json", scene_camera)
@@ -490,42 +561,121 @@ def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
     return n, n_inst, cam_json
 
 
+def _stage(out_dir):
+    """(staging folder, folders made on the way): a new hidden folder beside ``out_dir`` (inside
+    it when it exists already), where the export is written before it is moved into place."""
+    made, p = [], out_dir if out_dir.is_dir() else out_dir.parent
+    while not p.exists():
+        made.append(p)
+        p = p.parent
+    try:
+        for d in reversed(made):
+            d.mkdir()
+        where = out_dir if out_dir.is_dir() else out_dir.parent
+        return Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.export-", dir=where)), made
+    except OSError as e:
+        for d in made:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+        raise DatasetError(f"{out_dir}: cannot make the output folder ({e.strerror or one_line(e)})") from None
+
+
+def _publish(stage, out_dir, split):
+    """Move the staged export into ``out_dir``: the whole folder when ``out_dir`` is new; else the
+    top-level JSON files and each scene folder of ``split`` (a scene folder already there, from
+    an earlier export, is replaced whole; other splits and scenes stay)."""
+    if not out_dir.exists():
+        os.rename(stage, out_dir)
+        return
+    (out_dir / split).mkdir(exist_ok=True)
+    for scene in sorted((stage / split).iterdir()) if (stage / split).is_dir() else []:
+        target = out_dir / split / scene.name
+        if target.exists():
+            old = stage / f".old-{scene.name}"
+            os.rename(target, old)
+        os.rename(scene, target)
+    for item in sorted(stage.iterdir()):
+        if item.is_file():
+            os.replace(item, out_dir / item.name)
+    shutil.rmtree(stage)
+
+
 def export_bop(path, out_dir, camera_key=None, split="train", image_format="png", depth_scale=0.1):
     """Export a training set to the BOP-scenewise layout (see the module docstring).
 
     path: the .h5 file; out_dir: the BOP dataset folder; camera_key: one camera, or None for
     all (scene ids 1, 2, … in the file's camera order; scene folders ``out_dir/<split>/
-    <scene_id:06d>``); image_format: "png" or "jpg"; depth_scale: mm per depth PNG unit
-    (0.1 mm → up to 6.5 m). Object ids are the mask ids; translations in mm; only objects
-    with a pose in a frame are listed for it; ``px_count_valid`` = ``px_count_all`` (every
-    pixel of a rendered silhouette has rendered depth). Writes ``camera.json`` (one camera) or
-    ``camera_<key>.json``, and ``ambfpp_export.json`` (source, cameras ↔ scene ids, object
-    names ↔ ids). Returns a :class:`BopExport`."""
+    <scene_id:06d>``); split: a plain folder name (no path); image_format: "png" or "jpg";
+    depth_scale: mm per depth PNG unit (0.1 mm → up to 6.5 m; refused when the file's depths
+    would overflow 65535 units or its nearest surface round to 0). Object ids are the mask ids;
+    translations in mm; only objects with a pose in a frame are listed for it;
+    ``px_count_valid`` = ``px_count_all`` (every pixel of a rendered silhouette has rendered
+    depth). Writes ``camera.json`` (one camera) or ``camera_<key>.json``, and
+    ``ambfpp_export.json`` (source, cameras ↔ scene ids, object names ↔ ids). Returns a
+    :class:`BopExport`.
+
+    The file is checked first with :func:`verify_dataset` (the export refuses what verify
+    refuses: one DatasetError naming the file and the first problem's dataset), and the export
+    is written into a hidden folder beside ``out_dir`` and moved into place at the end, so a
+    failure leaves ``out_dir`` as it was (no half-written folder)."""
+    from ..io import is_plain_name
     if image_format not in ("png", "jpg"):
         raise DatasetError(f"image_format must be png or jpg, got {image_format!r}")
-    if not depth_scale > 0:
-        raise DatasetError(f"depth_scale must be > 0 mm, got {depth_scale!r}")
+    if not is_plain_name(split):
+        raise DatasetError(f"split: expected a plain folder name (letters, digits, '_', '.', '-'; not a path, "
+                           f"not '.' or '..'), got {split!r}")
+    try:
+        depth_scale = float(depth_scale)
+    except (TypeError, ValueError):
+        raise DatasetError(f"depth_scale must be a number of mm > 0, got {depth_scale!r}") from None
+    if not (math.isfinite(depth_scale) and depth_scale > 0):
+        raise DatasetError(f"depth_scale must be a finite number of mm > 0, got {depth_scale!r}")
     out_dir = Path(out_dir)
-    with open_training_set(path) as f:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DatasetError(f"{out_dir}: exists and is not a folder; the output is the BOP dataset folder")
+    with open_training_set(path) as f, h5_errors(path):
         cameras = L.root_attrs_json(f.attrs, "cameras")
-        objects = L.root_attrs_json(f.attrs, "objects")
         if camera_key is not None and camera_key not in cameras:
             raise DatasetError(f"{path}: no camera {camera_key!r} (cameras: {', '.join(cameras)})")
-        keys = cameras if camera_key is None else [camera_key]
-        scenes, warnings, n_img, n_inst = {}, [], 0, 0
-        for key in keys:
-            scene_dir = out_dir / split / f"{cameras.index(key) + 1:06d}"
-            g = f["cameras"][key]
-            if np.any(np.asarray(g.attrs["distortion"]) != 0):
-                warnings.append(f"camera {key}: the images are distorted ({_text(g.attrs['distortion_model'])} "
-                                f"{np.asarray(g.attrs['distortion']).round(6).tolist()}); BOP assumes a pinhole camera")
-            ni, nk, cam_json = _export_camera(f, key, scene_dir, image_format, depth_scale, objects)
-            _json_dump(out_dir / ("camera.json" if len(keys) == 1 else f"camera_{key}.json"), cam_json)
-            scenes[key], n_img, n_inst = scene_dir, n_img + ni, n_inst + nk
-        _json_dump(out_dir / "ambfpp_export.json",
-                   {"source": str(Path(path).resolve()), "session_hash": _text(f.attrs["session_hash"]),
-                    "split": split, "scenes": {k: int(p.name) for k, p in scenes.items()}, "objects": objects,
-                    "units": {"cam_t_m2c": "mm", "depth": f"PNG value × {depth_scale} = mm"},
-                    "notes": "px_count_valid = px_count_all (rendered depth); no mask/ (full silhouettes) folder",
-                    "warnings": warnings})
+    report = verify_dataset(path)                # the export refuses what verify refuses
+    if not report.ok:
+        raise DatasetError(f"not exported: {report.error_line()}; see `ambfpp dataset verify {path}`")
+    keys = cameras if camera_key is None else [camera_key]
+    for key in keys:
+        _check_depth_scale(path, key, report.depth_range.get(key, (math.inf, 0.0)), depth_scale)
+    stage, made = _stage(out_dir)
+    try:
+        with open_training_set(path) as f, h5_errors(path):
+            objects = L.root_attrs_json(f.attrs, "objects")
+            scenes, warnings, n_img, n_inst = {}, [], 0, 0
+            for key in keys:
+                scene = Path(split) / f"{cameras.index(key) + 1:06d}"
+                g = f["cameras"][key]
+                if np.any(np.asarray(g.attrs["distortion"]) != 0):
+                    warnings.append(f"camera {key}: the images are distorted ({_text(g.attrs['distortion_model'])} "
+                                    f"{np.asarray(g.attrs['distortion']).round(6).tolist()}); BOP assumes a pinhole "
+                                    "camera")
+                ni, nk, cam_json = _export_camera(f, key, stage / scene, image_format, depth_scale, objects)
+                _json_dump(stage / ("camera.json" if len(keys) == 1 else f"camera_{key}.json"), cam_json)
+                scenes[key], n_img, n_inst = out_dir / scene, n_img + ni, n_inst + nk
+            _json_dump(stage / "ambfpp_export.json",
+                       {"source": str(Path(path).resolve()), "session_hash": _text(f.attrs["session_hash"]),
+                        "split": split, "scenes": {k: int(p.name) for k, p in scenes.items()}, "objects": objects,
+                        "units": {"cam_t_m2c": "mm", "depth": f"PNG value × {depth_scale} = mm"},
+                        "notes": "px_count_valid = px_count_all (rendered depth); no mask/ (full silhouettes) folder",
+                        "warnings": warnings})
+        try:
+            _publish(stage, out_dir, split)
+        except OSError as e:
+            raise DatasetError(f"{out_dir}: cannot move the export into place ({e.strerror or one_line(e)})") from None
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        for d in made:
+            try:
+                d.rmdir()
+            except OSError:
+                pass
+        raise
     return BopExport(out_dir, scenes, n_img, n_inst, warnings)

@@ -30,6 +30,13 @@ How a file is written, so that an interrupted run never looks finished and can b
   checkpoint stays on disk and ``--resume`` can continue once there is room) and no final file is
   made;
 * an output path that is a directory is refused before anything is read or rendered;
+* the inputs are checked before the ``.partial`` file is made: a labels source with a ``check``
+  method (``check(session, camera_keys)``, as :class:`pipelines.render.SessionLabels` has) checks
+  the frame images (exist, readable header, 8 bits, the camera's size, not cut short) and reads
+  the meshes; an input error found later (an image that does not decode, labels that stop)
+  removes the ``.partial`` file this run made (a ``.partial`` resumed from an earlier run is
+  kept), so a bad input leaves nothing at the output path, while an interrupted run (Ctrl-C,
+  kill -9) leaves its ``.partial`` for ``resume``;
 * labels (rendering) run in a background thread and frame images are decoded by two more,
   a few frames ahead of the HDF5 writes (OpenCV and HDF5 release the GIL while they decode,
   compress and write).
@@ -57,7 +64,7 @@ import h5py
 import numpy as np
 
 from .. import __version__
-from ..errors import DatasetError
+from ..errors import AmbfppError, DatasetError
 from . import layout as L
 
 #: frames between two checkpoints (flush + frames_done update)
@@ -343,9 +350,18 @@ def _ordered_map(fn, items, workers=IMAGE_THREADS, depth=PREFETCH_FRAMES):
 
 def read_rgb(path, width, height):
     """A frame image as RGB uint8 (H, W, 3): OpenCV reads BGR(A) or grey, converted here.
-    Raises DatasetError for an unreadable file, a non-8-bit image or the wrong size."""
+    Raises DatasetError for a missing or unreadable file, a non-8-bit image or the wrong size.
+    The bytes are read here and decoded from memory, so OpenCV prints no warning of its own
+    on stderr for a file it cannot open."""
     import cv2
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    p = Path(path)
+    if not p.is_file():
+        raise DatasetError(f"{path}: {'is a directory, expected a frame image' if p.is_dir() else 'no such frame image'}")
+    try:
+        data = np.fromfile(str(p), np.uint8)
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read the frame image ({e.strerror or e})") from None
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise DatasetError(f"{path}: unreadable image")
     if img.dtype != np.uint8:
@@ -882,7 +898,7 @@ def _refuse_directories(paths):
 def _write_target(target, session, meta, compression, labels_fn, prog, checkpoint_frames, resume, resumed, repaired):
     """Write (or resume) one file of the run and rename it into place. A failed write (OSError)
     becomes one DatasetError naming the partial file (see :func:`_storage_error`)."""
-    f, kept = None, False
+    f, kept, created = None, False, False
     try:
         if resume and target.partial.exists():
             f, rewound = _open_partial(target, meta)
@@ -893,6 +909,7 @@ def _write_target(target, session, meta, compression, labels_fn, prog, checkpoin
             with _writing():
                 if target.partial.exists():
                     target.partial.unlink()
+                created = True
                 f = h5py.File(target.partial, "w", rdcc_nbytes=0)
                 _hold_metadata(f)          # nothing reaches the disk before the flush (no torn skeleton)
                 extra = ({"shard_index": target.shard_index, "shard_count": target.shard_count}
@@ -911,12 +928,20 @@ def _write_target(target, session, meta, compression, labels_fn, prog, checkpoin
         if not kept and target.partial.exists():
             target.partial.unlink()
         raise _storage_error(e.error, target.partial, kept) from None
-    except BaseException:
+    except BaseException as e:
         if f is not None:
             try:
                 f.close()
             except Exception:             # closing flushes: it can fail for want of space too
                 _abandon(f)
+        if created and isinstance(e, AmbfppError):
+            # an input error (a frame image, a mesh, the labels): a .partial this run made is
+            # removed, nothing is left at the output path; an interruption (Ctrl-C, kill) keeps it
+            # for --resume, and a .partial resumed from an earlier run is kept as it is
+            try:
+                target.partial.unlink()
+            except FileNotFoundError:
+                pass
         raise
 
 
@@ -956,6 +981,8 @@ def package_session(session_path, out_path, compression=L.DEFAULT_COMPRESSION, s
     labels: the labels source, a callable ``(session, camera_key) -> iterable of (camera_key,
     frame_index, FrameLabels)`` (frame indices relative to the session it is given), e.g.
     ``pipelines.render.session_labels("pyrender")`` (what ``ambfpp package`` passes); its
+    ``check(session, camera_keys)`` method, when it has one, is called before anything is
+    written (it raises for bad frame images or meshes); its
     ``labels_source`` attribute, when it has one, is the name recorded in the file (else its
     module and qualified name). progress: True for a tqdm bar on stderr, False for none, or a
     callable ``(frames_done, frames_total)`` called after each checkpoint. checkpoint_frames:
@@ -988,6 +1015,9 @@ def package_session(session_path, out_path, compression=L.DEFAULT_COMPRESSION, s
     meta = _root_meta(session, compression, labels_source, shard_frames)
     targets = _targets(out, session, shard_frames)
     _refuse_directories([p for t in targets for p in (t.final, t.partial)])
+    check = getattr(labels, "check", None)
+    if callable(check):              # the labels source checks its inputs (frame images, meshes) first
+        check(session, list(session.cameras))
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -69,7 +69,13 @@ shows a tqdm bar on stderr. Frames are rendered in order; images are not read.
 ``session_labels(backend)`` is the labels source that :func:`pipelines.dataset.package_session`
 takes (what ``ambfpp package --backend`` passes): the packager never imports the renderer.
 
-Modules: :mod:`.labels` (FrameLabels, CameraPlan/camera_plan, LabelRenderer, render_session,
+Before anything is rendered or written, ``ambfpp render`` and ``ambfpp package`` check the
+inputs the same way (:func:`check_inputs`: every frame image exists, is an 8-bit image of the
+camera's size and not cut short, :mod:`.frames`; every mesh reads), so both refuse the same
+session. The packager does it through the labels source's ``check`` method
+(:meth:`SessionLabels.check`).
+
+Modules: :mod:`.frames` (the frame-image check), :mod:`.labels` (FrameLabels, CameraPlan/camera_plan, LabelRenderer, render_session,
 session_labels; the rendering method), :mod:`.backends` (pyrender / raycast), :mod:`.overlay` (draw_overlay,
 write_overlays: contour previews on the real frames), :mod:`.export` (render_to_folder: the
 files of ``ambfpp render`` and their layout). Importing this package needs only numpy (and
@@ -77,6 +83,7 @@ scipy through :mod:`pipelines.geometry`); OpenCV, open3d and pyrender load when 
 """
 
 from .export import render_to_folder  # noqa: F401
-from .labels import (CameraPlan, FrameLabels, LabelRenderer, SessionLabels, camera_plan, render_session,  # noqa: F401
-                     session_labels)
+from .frames import check_frame_image, check_frame_images  # noqa: F401
+from .labels import (CameraPlan, FrameLabels, LabelRenderer, SessionLabels, camera_plan, check_inputs,  # noqa: F401
+                     load_session_meshes, render_session, session_labels)
 from .overlay import draw_overlay, write_overlays  # noqa: F401

@@ -122,17 +122,20 @@ def render_to_folder(session, out_dir, backend="pyrender", camera_key=None, over
     camera_key: one camera or None for all; overlays: N > 0 also writes an overlay PNG of every
     N-th frame (frames 0, N, 2N, …; their images are read ahead in a thread); roi: see
     :func:`pipelines.render.render_session`. Mask, depth and overlay files are encoded and
-    written in two threads while the next frames render. Returns :class:`RenderSummary`.
+    written in two threads while the next frames render. The frame images and meshes are checked
+    first (:func:`pipelines.render.check_inputs`: the same check as ``ambfpp package``), so a bad
+    input raises before anything is written. Returns :class:`RenderSummary`.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     from ..io import atomic_write
-    from .labels import _as_session, render_session
+    from .labels import _as_session, check_inputs, render_session
     from .overlay import draw_overlay, read_frame
     if not isinstance(overlays, int) or overlays < 0:
         raise RenderError(f"overlays: expected an integer ≥ 0, got {overlays!r}")
     t0 = time.perf_counter()
     session = _as_session(session)
+    meshes = check_inputs(session, camera_key)     # frame images and meshes, before anything is written
     out_dir = Path(out_dir)
     cams, records, visib, intrinsics = {}, {}, {}, {}
     pending = deque()
@@ -150,7 +153,7 @@ def render_to_folder(session, out_dir, backend="pyrender", camera_key=None, over
 
     with ThreadPoolExecutor(max_workers=2) as pool, ThreadPoolExecutor(max_workers=1) as reader:
         reads = {}                               # frame images read ahead, in their own thread
-        for key, i, labels in render_session(session, camera_key, backend, roi, progress):
+        for key, i, labels in render_session(session, camera_key, backend, roi, progress, meshes=meshes):
             cam = session.cameras[key]
             if key not in cams:
                 cams[key] = CameraSummary(key)

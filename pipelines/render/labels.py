@@ -12,6 +12,7 @@ gives the same pixels (tested), so ``roi=False`` only costs time.
 """
 
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 
@@ -274,18 +275,11 @@ class LabelRenderer:
         self.backend = make_backend(backend, self.meshes)
 
     @classmethod
-    def from_session(cls, session, backend="pyrender", roi=True):
+    def from_session(cls, session, backend="pyrender", roi=True, meshes=None):
         """A renderer for the objects of a :class:`pipelines.session.Session` (meshes read with
-        :func:`pipelines.io.mesh.load_mesh` in the session's units)."""
-        from ..io import UNIT_SCALE
-        from ..io.mesh import load_mesh
-        meshes = []
-        for obj in session.objects.values():
-            units = next((u for u, s in UNIT_SCALE.items() if s == obj.scale), None)
-            if units is None:
-                raise RenderError(f"object {obj.name}: unknown mesh scale {obj.scale}")
-            m = load_mesh(obj.mesh, units)
-            meshes.append((np.asarray(m.vertices), np.asarray(m.triangles)))
+        :func:`load_session_meshes`, unless ``meshes`` gives them already)."""
+        if meshes is None:
+            meshes = load_session_meshes(session)
         objs = list(session.objects.values())
         return cls(meshes, [o.id for o in objs], [o.name for o in objs], [o.keypoints for o in objs], backend, roi)
 
@@ -486,6 +480,61 @@ class LabelRenderer:
         return uv, z, vis
 
 
+def load_session_meshes(session):
+    """[(V (n, 3) metres, F (m, 3))] of the session's objects, in its order, read with
+    :func:`pipelines.io.mesh.load_mesh` in the session's units (a bad mesh raises
+    FileFormatError naming it)."""
+    from ..io import UNIT_SCALE
+    from ..io.mesh import load_mesh
+    meshes = []
+    for obj in session.objects.values():
+        units = next((u for u, s in UNIT_SCALE.items() if s == obj.scale), None)
+        if units is None:
+            raise RenderError(f"object {obj.name}: unknown mesh scale {obj.scale}")
+        m = load_mesh(obj.mesh, units)
+        meshes.append((np.asarray(m.vertices), np.asarray(m.triangles)))
+    return meshes
+
+
+def _mesh_key(session):
+    """What the loaded meshes of a session depend on: each object's mesh file (path, size, mtime)
+    and scale."""
+    key = []
+    for obj in session.objects.values():
+        try:
+            st = os.stat(obj.mesh)
+            stamp = (st.st_size, st.st_mtime_ns)
+        except OSError:
+            stamp = None
+        key.append((obj.name, os.fspath(obj.mesh), obj.scale, stamp))
+    return tuple(key)
+
+
+def camera_keys(session, camera_key=None):
+    """The cameras to label: every camera of the session (None) or ``camera_key``, which must be
+    one of them (RenderError otherwise)."""
+    keys = list(session.cameras) if camera_key is None else [camera_key]
+    for key in keys:
+        if key not in session.cameras:
+            raise RenderError(f"no camera {key!r} in session {session.name} (cameras: {', '.join(session.cameras)})")
+    return keys
+
+
+def check_inputs(session, cameras=None):
+    """Check what labels of ``session`` are made from and aligned to, before anything is rendered
+    or written: the frame images of ``cameras`` (a camera key, a list of them, or None for all;
+    :func:`pipelines.render.frames.check_frame_images`) and the meshes, which are returned
+    (:func:`load_session_meshes`). Raises an AmbfppError (FileFormatError naming the file) for
+    the first bad one."""
+    from .frames import check_frame_images
+    if cameras is None or isinstance(cameras, str):
+        keys = camera_keys(session, cameras)
+    else:
+        keys = [k for c in cameras for k in camera_keys(session, c)]
+    check_frame_images(session, keys)
+    return load_session_meshes(session)
+
+
 def _as_session(session):
     if isinstance(session, (str, bytes)) or hasattr(session, "__fspath__"):
         from ..io import read_session
@@ -493,7 +542,7 @@ def _as_session(session):
     return session
 
 
-def render_session(session, camera_key=None, backend="pyrender", roi=True, progress=True):
+def render_session(session, camera_key=None, backend="pyrender", roi=True, progress=True, meshes=None):
     """Render the labels of every frame of a session.
 
     session: :class:`pipelines.session.Session` or the path of ``session.yaml`` (or its folder);
@@ -502,15 +551,14 @@ def render_session(session, camera_key=None, backend="pyrender", roi=True, progr
     present objects (same labels, faster); progress: a tqdm bar on stderr.
     Yields ``(camera_key, frame_index, FrameLabels)`` frame by frame, cameras in turn. Frame
     images are not read. One renderer serves all frames and is closed when the iteration ends.
+    meshes: the objects' meshes already read by :func:`load_session_meshes` (or
+    :func:`check_inputs`), else they are read here.
     """
     session = _as_session(session)
-    keys = list(session.cameras) if camera_key is None else [camera_key]
-    for key in keys:
-        if key not in session.cameras:
-            raise RenderError(f"no camera {key!r} in session {session.name} (cameras: {', '.join(session.cameras)})")
+    keys = camera_keys(session, camera_key)
     from tqdm import tqdm
     total = sum(len(session.cameras[k]) for k in keys)
-    renderer = LabelRenderer.from_session(session, backend, roi)
+    renderer = LabelRenderer.from_session(session, backend, roi, meshes)
     names = list(session.objects)
     try:
         with tqdm(total=total, disable=not progress, file=sys.stderr, unit="frame", desc="render") as bar:
@@ -536,9 +584,18 @@ class SessionLabels:
     def __init__(self, backend: str = "pyrender", roi: bool = True):
         self.backend, self.roi = str(backend), bool(roi)
         self.labels_source = self.backend
+        self._meshes = None                 # (mesh key, meshes) read by check()
+
+    def check(self, session, camera_keys=None):
+        """Check the session's inputs before the packager writes anything (:func:`check_inputs`:
+        every frame image of ``camera_keys`` (None: all cameras) and the meshes); the meshes
+        read are kept for the calls that follow."""
+        self._meshes = (_mesh_key(session), check_inputs(session, camera_keys))
 
     def __call__(self, session, camera_key: str):
-        return render_session(session, camera_key=camera_key, backend=self.backend, roi=self.roi, progress=False)
+        meshes = self._meshes[1] if self._meshes and self._meshes[0] == _mesh_key(session) else None
+        return render_session(session, camera_key=camera_key, backend=self.backend, roi=self.roi, progress=False,
+                              meshes=meshes)
 
     def __repr__(self):
         return f"SessionLabels({self.backend!r}, roi={self.roi})"
