@@ -105,13 +105,8 @@ def _prepare(src, dst, weights, min_points, method):
         raise RegistrationError(f"{method}: points must be (N, 3) arrays, got src {a.shape} and dst {b.shape}")
     if a.shape != b.shape:
         raise RegistrationError(f"{method}: src and dst differ in length ({len(a)} vs {len(b)} points)")
-    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
-        rows = np.flatnonzero(~(np.isfinite(a).all(1) & np.isfinite(b).all(1)))
-        raise RegistrationError(f"{method}: NaN or infinity in point(s) {rows[:10].tolist()}")
-    big = np.flatnonzero((np.abs(a) > MAX_COORDINATE_M).any(1) | (np.abs(b) > MAX_COORDINATE_M).any(1))
-    if big.size:
-        raise RegistrationError(f"{method}: coordinates beyond {MAX_COORDINATE_M:g} m in point(s) {big[:10].tolist()}; "
-                                "the points are in metres (a file in mm says so with '# units: mm')")
+    if a.size and not (np.abs(a).max() <= MAX_COORDINATE_M and np.abs(b).max() <= MAX_COORDINATE_M):  # NaN fails
+        _refuse_coordinates(a, b, method)
     if weights is None:
         w = np.ones(len(a))
     else:
@@ -126,6 +121,16 @@ def _prepare(src, dst, weights, min_points, method):
     return a, b, w, ca, cb
 
 
+def _refuse_coordinates(a, b, method):
+    """Raise for the points of ``a`` or ``b`` that are not finite or beyond MAX_COORDINATE_M."""
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        rows = np.flatnonzero(~(np.isfinite(a).all(1) & np.isfinite(b).all(1)))
+        raise RegistrationError(f"{method}: NaN or infinity in point(s) {rows[:10].tolist()}")
+    big = np.flatnonzero((np.abs(a) > MAX_COORDINATE_M).any(1) | (np.abs(b) > MAX_COORDINATE_M).any(1))
+    raise RegistrationError(f"{method}: coordinates beyond {MAX_COORDINATE_M:g} m in point(s) {big[:10].tolist()}; "
+                            "the points are in metres (a file in mm says so with '# units: mm')")
+
+
 def _spread(centred, w):
     """Singular values of the weighted centred points, largest first."""
     return np.linalg.svd(np.sqrt(w)[:, None] * centred, compute_uv=False)
@@ -134,7 +139,8 @@ def _spread(centred, w):
 def _check_rank(centred, w, need, method, which):
     """Raise unless the centred points span ``need`` dimensions; return their condition number."""
     s = _spread(centred, w)
-    rank = int(np.sum(s > DEGENERACY_TOL * s[0])) if s[0] > 0 else 0
+    s0 = float(s[0])
+    rank = sum(float(v) > DEGENERACY_TOL * s0 for v in s) if s0 > 0 else 0
     if rank < need:
         shape = ("all at one location", "collinear", "coplanar")[rank]
         cond = s[0] / s[need - 1] if s[need - 1] > 0 else float("inf")
@@ -164,9 +170,10 @@ def register_affine(src, dst, weights=None):
     two frames", IEEE Access 6, 2018.
     """
     a, b, w, ca, cb = _prepare(src, dst, weights, 4, "affine")
-    cond = _check_rank(a - ca, w, 3, "affine", "source")
+    ac = a - ca
+    cond = _check_rank(ac, w, 3, "affine", "source")
     sw = np.sqrt(w)[:, None]
-    X, *_ = np.linalg.lstsq(sw * (a - ca), sw * (b - cb), rcond=None)
+    X, *_ = np.linalg.lstsq(sw * ac, sw * (b - cb), rcond=None)
     M = X.T
     return _result(M, cb - M @ ca, a, b, w, ca, cb, "affine", "affine", cond, decomposition=decompose_affine(M))
 
@@ -187,9 +194,18 @@ def decompose_affine(M):
                                principal_scales=np.linalg.svd(M, compute_uv=False))
 
 
-def _cross_covariance(a, b, w, ca, cb):
-    """H = Σ wᵢ (aᵢ − ā)(bᵢ − b̄)ᵀ."""
-    return ((a - ca) * w[:, None]).T @ (b - cb)
+def _centred_pair(a, b, w, ca, cb, method):
+    """Both point sets centred, each checked to span a plane at least (else the rotation is not
+    determined); returns (a − ā, b − b̄, condition number of the centred source)."""
+    ac, bc = a - ca, b - cb
+    cond = _check_rank(ac, w, 2, method, "source")
+    _check_rank(bc, w, 2, method, "destination")
+    return ac, bc, cond
+
+
+def _cross_covariance(ac, bc, w):
+    """H = Σ wᵢ (aᵢ − ā)(bᵢ − b̄)ᵀ from the centred points."""
+    return (ac * w[:, None]).T @ bc
 
 
 def register_rigid(src, dst, weights=None):
@@ -201,9 +217,8 @@ def register_rigid(src, dst, weights=None):
     (the determinant correction).
     """
     a, b, w, ca, cb = _prepare(src, dst, weights, 3, "rigid")
-    cond = _check_rank(a - ca, w, 2, "rigid", "source")
-    _check_rank(b - cb, w, 2, "rigid", "destination")
-    U, _, Vt = np.linalg.svd(_cross_covariance(a, b, w, ca, cb))
+    ac, bc, cond = _centred_pair(a, b, w, ca, cb, "rigid")
+    U, _, Vt = np.linalg.svd(_cross_covariance(ac, bc, w))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
     R = Vt.T @ D @ U.T
     return _result(R, cb - R @ ca, a, b, w, ca, cb, "rigid", "rigid", cond)
@@ -219,9 +234,8 @@ def register_rigid_horn(src, dst, weights=None):
     JOSA A 4(4), 1987.
     """
     a, b, w, ca, cb = _prepare(src, dst, weights, 3, "horn")
-    cond = _check_rank(a - ca, w, 2, "horn", "source")
-    _check_rank(b - cb, w, 2, "horn", "destination")
-    S = _cross_covariance(a, b, w, ca, cb)
+    ac, bc, cond = _centred_pair(a, b, w, ca, cb, "horn")
+    S = _cross_covariance(ac, bc, w)
     (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = S
     N = np.array([
         [xx + yy + zz, yz - zy, zx - xz, xy - yx],
@@ -244,13 +258,12 @@ def register_similarity(src, dst, weights=None):
     point patterns", IEEE PAMI 13(4), 1991.
     """
     a, b, w, ca, cb = _prepare(src, dst, weights, 3, "similarity")
-    cond = _check_rank(a - ca, w, 2, "similarity", "source")
-    _check_rank(b - cb, w, 2, "similarity", "destination")
-    H = _cross_covariance(a, b, w, ca, cb) / w.sum()
+    ac, bc, cond = _centred_pair(a, b, w, ca, cb, "similarity")
+    H = _cross_covariance(ac, bc, w) / w.sum()
     U, D, Vt = np.linalg.svd(H)
     S = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
     R = Vt.T @ S @ U.T
-    var_a = np.sum(w * np.sum((a - ca) ** 2, axis=1)) / w.sum()
+    var_a = np.sum(w * np.sum(ac ** 2, axis=1)) / w.sum()
     c = float(np.trace(np.diag(D) @ S) / var_a)
     return _result(c * R, cb - c * R @ ca, a, b, w, ca, cb, "similarity", "similarity", cond, scale=c)
 
