@@ -278,3 +278,25 @@ def stop_process(proc):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+@contextmanager
+def node_with_peer(tmp_path_factory, config, node_name, pubs, subs):
+    """A fresh master, the plugin node (``python -m ambf_plugin.node --config CONFIG``, its output
+    in a log file) and a connected :class:`Peer`; yields (peer, master, node, log) and stops all
+    three afterwards."""
+    master = Master(tmp_path_factory.mktemp("ros_home")).start()
+    log = open(tmp_path_factory.mktemp("log") / "node.log", "w+")
+    node = start_node(master.env, [sys.executable, "-m", "ambf_plugin.node", "--config", str(config),
+                                   f"__name:={node_name}", "__log:=/dev/null"], log)
+    peer = None
+    try:
+        peer = Peer(master.env, name="peer", pubs=pubs, subs=subs)
+        peer.connected()
+        yield peer, master, node, log
+    finally:
+        if peer:
+            peer.close()
+        stop_process(node)
+        master.stop()
+        log.close()

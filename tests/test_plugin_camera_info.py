@@ -18,7 +18,6 @@ projection matrix with a baseline term). A peer reads the published CameraInfo b
   ``project3dToPixel`` = P · [X; 1] dehomogenised.
 """
 
-import sys
 import time
 
 import numpy as np
@@ -28,7 +27,7 @@ from scipy.spatial.transform import Rotation
 
 from ambf_plugin.config import tf_available
 from pipelines.io import CameraModel, TransformRecord, read_camera_yaml, write_camera_yaml, write_transform_yaml
-from ros_support import Master, Peer, start_node, stop_process
+from ros_support import node_with_peer
 
 pytest.importorskip("rospy")
 
@@ -59,24 +58,11 @@ def rig(tmp_path_factory):
         "objects": {"microscope_left": {"kind": "camera", "topic": MICRO, "T_post": "hand_eye.yaml",
                                         "calibration": "calib/left.yaml", "camera_info_frame": FRAME},
                     "microscope_right": {"kind": "camera", "topic": MICRO}}}))
-    master = Master(tmp_path_factory.mktemp("ros_home")).start()
-    log = open(d / "node.log", "w+")
-    node = start_node(master.env, [sys.executable, "-m", "ambf_plugin.node", "--config", str(d / "scene.yaml"),
-                                   f"__name:={NODE}", "__log:=/dev/null"], log)
-    peer = None
-    try:
-        subs = {LEFT_CMD: "CameraCmd", RIGHT_CMD: "CameraCmd", LEFT_INFO: "CameraInfo", f"/{NODE}/status": "String"}
-        if tf:
-            subs["/tf"] = "TFMessage"
-        peer = Peer(master.env, name="peer", pubs={MICRO: "PoseStamped"}, subs=subs)
-        peer.connected()
+    subs = {LEFT_CMD: "CameraCmd", RIGHT_CMD: "CameraCmd", LEFT_INFO: "CameraInfo", f"/{NODE}/status": "String"}
+    if tf:
+        subs["/tf"] = "TFMessage"
+    with node_with_peer(tmp_path_factory, d / "scene.yaml", NODE, {MICRO: "PoseStamped"}, subs) as (peer, master, _, _):
         yield peer, master, d, tf
-    finally:
-        if peer:
-            peer.close()
-        stop_process(node)
-        master.stop()
-        log.close()
 
 
 def pinhole_from_info(msg):

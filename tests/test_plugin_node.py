@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.io import TransformRecord, write_transform_yaml
 from conftest import random_transform
-from ros_support import Master, Peer, free_port, ros_env, start_node, stop_process
+from ros_support import Master, Peer, free_port, node_with_peer, ros_env, start_node, stop_process
 
 pytest.importorskip("rospy")
 
@@ -113,24 +113,11 @@ def scene(tmp_path_factory):
 @pytest.fixture(scope="module")
 def rig(scene, tmp_path_factory):
     """A master, the node (python -m ambf_plugin.node with roslaunch-style remaps) and a peer."""
-    master = Master(tmp_path_factory.mktemp("ros_home")).start()
-    log = open(tmp_path_factory.mktemp("log") / "node.log", "w+")
-    node = start_node(master.env, [sys.executable, "-m", "ambf_plugin.node", "--config", str(scene[0]),
-                                   f"__name:={NODE}", "__log:=/dev/null"], log)
-    peer = None
-    try:
-        peer = Peer(master.env, name="peer",
-                    pubs={DRILL: "PoseStamped", MICRO: "PoseStamped", STYLUS: "TransformStamped", PROBE: "Pose"},
-                    subs={**{t: ("CameraCmd" if k == "microscope" else "RigidBodyCmd") for k, t in CMD.items()},
-                          STATUS: "String", "/tf": "TFMessage"})
-        peer.connected()
+    pubs = {DRILL: "PoseStamped", MICRO: "PoseStamped", STYLUS: "TransformStamped", PROBE: "Pose"}
+    subs = {**{t: ("CameraCmd" if k == "microscope" else "RigidBodyCmd") for k, t in CMD.items()},
+            STATUS: "String", "/tf": "TFMessage"}
+    with node_with_peer(tmp_path_factory, scene[0], NODE, pubs, subs) as (peer, _, node, log):
         yield peer, scene[1], node, log
-    finally:
-        if peer:
-            peer.close()
-        stop_process(node)
-        master.stop()
-        log.close()
 
 
 def send_and_wait(peer, topic, cmd_topic, items, expected, timeout=3.0):

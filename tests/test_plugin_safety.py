@@ -8,7 +8,6 @@ tracker and AMBF. Expected poses are computed here: the scene has identity trans
 import json
 import socket
 import struct
-import sys
 import time
 import xmlrpc.client
 
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from ros_support import Master, Peer, start_node, stop_process
+from ros_support import Peer, node_with_peer
 
 pytest.importorskip("rospy")
 
@@ -36,22 +35,10 @@ def rig(tmp_path_factory):
         "world": {"scale": SCALE}, "rate_hz": 50, "status_rate_hz": 10, "log_period_s": 0, "future_margin_s": 1.0,
         "objects": {"drill": {"kind": "body", "topic": DRILL}, "pointer": {"kind": "body", "topic": POINTER},
                     "phantom": {"kind": "body", "pose": {"translation": [0.1, 0.2, 0.3]}}}}))
-    master = Master(tmp_path_factory.mktemp("ros_home")).start()
-    log = open(d / "node.log", "w+")
-    node = start_node(master.env, [sys.executable, "-m", "ambf_plugin.node", "--config", str(d / "scene.yaml"),
-                                   f"__name:={NODE}", "__log:=/dev/null"], log)
-    peer = None
-    try:
-        peer = Peer(master.env, name="peer", pubs={DRILL: "PoseStamped", POINTER: "PoseStamped"},
-                    subs={**{t: "RigidBodyCmd" for t in CMD.values()}, STATUS: "String", DIAG: "DiagnosticArray"})
-        peer.connected()
+    subs = {**{t: "RigidBodyCmd" for t in CMD.values()}, STATUS: "String", DIAG: "DiagnosticArray"}
+    with node_with_peer(tmp_path_factory, d / "scene.yaml", NODE, {DRILL: "PoseStamped", POINTER: "PoseStamped"},
+                        subs) as (peer, master, node, _):
         yield peer, master, node
-    finally:
-        if peer:
-            peer.close()
-        stop_process(node)
-        master.stop()
-        log.close()
 
 
 def now_ns():

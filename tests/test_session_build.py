@@ -145,25 +145,33 @@ def test_digitize_points_in_the_reference_frame(tmp_path):
         digitize_points(t, T_ptr, tip, t + 0.5, np.repeat(T_ref[None], n, 0), max_dt=1e-3)
 
 
-def test_bag_export_writes_one_tum_per_tool(tmp_path):
+def write_pose_bag(bag, n, hidden):
+    """A ROS 1 bag with PoseStamped on /atracsys/Drill and /atracsys/Phantom, ``n`` messages each
+    at 100 Hz from t = 10 s, x = 1 mm per message; ``hidden(tool, i)`` gives the Atracsys bridge's
+    hidden message (stamp 0, zero pose)."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
-    from pipelines.bag import export_poses, tool_name
     ts = get_typestore(Stores.ROS1_NOETIC)
     PoseStamped, Header = ts.types["geometry_msgs/msg/PoseStamped"], ts.types["std_msgs/msg/Header"]
     Pose, Point, Quat = ts.types["geometry_msgs/msg/Pose"], ts.types["geometry_msgs/msg/Point"], ts.types["geometry_msgs/msg/Quaternion"]
     Time = ts.types["builtin_interfaces/msg/Time"]
-    bag = tmp_path / "t.bag"
     with Writer(bag) as w:
         conns = {tool: w.add_connection(f"/atracsys/{tool}/measured_cp", PoseStamped.__msgtype__, typestore=ts)
                  for tool in ("Drill", "Phantom")}
-        for i in range(20):
+        for i in range(n):
             for tool, c in conns.items():
-                hidden = tool == "Drill" and i in (3, 4)
-                stamp = Time(sec=0, nanosec=0) if hidden else Time(sec=10, nanosec=i * 10_000_000)
+                h = hidden(tool, i)
+                stamp = Time(sec=0, nanosec=0) if h else Time(sec=10, nanosec=i * 10_000_000)
                 msg = PoseStamped(header=Header(seq=i, stamp=stamp, frame_id="tracker"),
-                                  pose=Pose(position=Point(x=0.001 * i, y=0.0, z=0.0), orientation=Quat(x=0, y=0, z=0, w=1)))
+                                  pose=Pose(position=Point(x=0.0 if h else 0.001 * i, y=0.0, z=0.0),
+                                            orientation=Quat(x=0, y=0, z=0, w=1)))
                 w.write(c, 10 * 10**9 + i * 10**7, ts.serialize_ros1(msg, PoseStamped.__msgtype__))
+
+
+def test_bag_export_writes_one_tum_per_tool(tmp_path):
+    from pipelines.bag import export_poses, tool_name
+    bag = tmp_path / "t.bag"
+    write_pose_bag(bag, 20, lambda tool, i: tool == "Drill" and i in (3, 4))
     res = export_poses(bag, tmp_path / "out")
     drill = read_tum(tmp_path / "out" / "Drill.tum")
     assert len(drill.times) == 18 and "2 hidden" in res.summary()
@@ -175,23 +183,9 @@ def test_bag_export_writes_one_tum_per_tool(tmp_path):
 
 
 def test_bag_export_of_a_named_topic_that_is_always_hidden_is_an_error(tmp_path):
-    from rosbags.rosbag1 import Writer
-    from rosbags.typesys import Stores, get_typestore
     from pipelines.bag import export_poses
-    ts = get_typestore(Stores.ROS1_NOETIC)
-    PoseStamped, Header = ts.types["geometry_msgs/msg/PoseStamped"], ts.types["std_msgs/msg/Header"]
-    Pose, Point, Quat = ts.types["geometry_msgs/msg/Pose"], ts.types["geometry_msgs/msg/Point"], ts.types["geometry_msgs/msg/Quaternion"]
-    Time = ts.types["builtin_interfaces/msg/Time"]
     bag = tmp_path / "t.bag"
-    with Writer(bag) as w:
-        conns = {tool: w.add_connection(f"/atracsys/{tool}/measured_cp", PoseStamped.__msgtype__, typestore=ts)
-                 for tool in ("Drill", "Phantom")}
-        for i in range(10):
-            for tool, c in conns.items():
-                stamp = Time(sec=0, nanosec=0) if tool == "Drill" else Time(sec=10, nanosec=i * 10_000_000)
-                msg = PoseStamped(header=Header(seq=i, stamp=stamp, frame_id="tracker"),
-                                  pose=Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=Quat(x=0, y=0, z=0, w=1)))
-                w.write(c, 10 * 10**9 + i * 10**7, ts.serialize_ros1(msg, PoseStamped.__msgtype__))
+    write_pose_bag(bag, 10, lambda tool, i: tool == "Drill")
     # all topics: the hidden tool is a note, the other is written
     res = export_poses(bag, tmp_path / "all")
     assert sorted(p.name for p in (tmp_path / "all").iterdir()) == ["Phantom.tum"]
