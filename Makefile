@@ -61,9 +61,11 @@ bench: setup
 	$(PY) bench/calibration.py
 	$(PY) bench/startup.py
 	$(PY) bench/dataset.py
+	$(PY) bench/loader.py
 	$(PY) bench/render.py
 	$(PY) bench/plugin_latency.py
 	$(PY) bench/replay_load.py
+	MPLBACKEND=Agg $(PY) bench/demo.py
 
 # The VNC-in-a-browser test (tests/test_desktop.py): docker/entrypoint.sh --desktop-only on a
 # private display, noVNC opened in headless Chromium. It reuses the `apt` recipe above with this

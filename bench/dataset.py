@@ -14,7 +14,21 @@ chunk, timed in the same run. Target: the fast option ≥ 3× the plain gzip-4 t
 (c) FrameDataset random access (frames/s, every field) beside raw h5py slicing of the same
 datasets through open handles, same random order. Target: overhead ≤ 10 %.
 
-Prints Markdown. Each figure is the best of ``--repeat`` runs (default 2).
+(d) real-time factor: labelling (pyrender) + packaging a 30 fps 640×480 stereo session end to end
+with the default compression, ``workers=1`` and every core (``workers=None`` picks the cores, at
+most one worker per MIN_FRAMES_PER_WORKER frames, so it is also given as ``workers=<cores>``),
+beside a baseline in the same run: the loop a user would write by hand (render_session, read each
+frame, h5py writes with gzip level 4 and one frame per chunk, one thread; what ``package`` did
+before). The session is the drilling sequence of the sample session
+(:mod:`pipelines.samples.rig_session`, cached; 60 frames per camera, 2 s, objects covering 40–52 %
+of the frame) with its ground-truth poses, as it is (2 s) and looped to 10 s (``--loops``).
+Frames/s counts labelled frames (both cameras); real-time factor = labelled frames/s ÷ recorded
+frames/s (60 for a 30 fps stereo pair); ≥ 1 is faster than the recording. The figures include
+every start-up (imports, GL contexts, camera set-up, worker processes). Target: ≥ 1 (≥ 60
+labelled frames/s) on 2 cores.
+
+Prints Markdown. Each figure is the best of ``--repeat`` runs (default 2); (d) runs baseline and
+packager variants interleaved, repeat by repeat.
 """
 
 import argparse
@@ -137,19 +151,115 @@ def bench_loader(root, repeat):
           " only the three images are read per item.)\n")
 
 
+# --------------------------------------------------------------------------- (d) real-time factor
+FPS = 30
+
+
+def sample_stereo_session(root, loops=1):
+    """session.yaml over the sample session's drilling sequence (both cameras, ground-truth
+    T_cam_obj), its 60 frames played ``loops`` times at 30 fps (frame files repeat, times go on).
+    Returns its path."""
+    from pipelines.io import read_tum, write_frames_csv, write_session_yaml, write_tum
+    from pipelines.io.frames import read_frames_csv
+    from pipelines.io.tum import poses_at_times
+    from pipelines.samples import rig_session
+    src = rig_session.ensure_sample_session(progress=False)
+    root.mkdir(parents=True, exist_ok=True)
+    files, times = read_frames_csv(src / "drilling" / "frames.csv")
+    n = len(files)
+    new_times = times[0] + np.arange(n * loops) / FPS
+    doc = {"name": f"drilling_x{loops}", "cameras": {}, "poses": {},
+           "objects": {"drill": {"mesh": str(src / "meshes" / "drill.stl"), "units": "mm", "id": 1,
+                                 "keypoints": {"tip": [0.0, 0.0, 0.15]}},
+                       "phantom": {"mesh": str(src / "meshes" / "phantom.stl"), "units": "mm", "id": 2}}}
+    for cam in ("left", "right"):
+        cam_files = [str(src / "drilling" / cam / Path(f).name) for f in files] * loops
+        write_frames_csv(root / f"{cam}_frames.csv", cam_files, new_times)
+        doc["cameras"][cam] = {"camera": str(src / "ground_truth" / f"{cam}.yaml"), "frames": f"{cam}_frames.csv"}
+        doc["poses"][cam] = {}
+        for obj in ("drill", "phantom"):
+            traj = read_tum(src / "ground_truth" / f"drilling_{cam}_{obj}.tum")
+            T = np.tile(poses_at_times(times, traj.times, traj.T, 1e-6), (loops, 1, 1))
+            keep = np.isfinite(T).all(axis=(1, 2))
+            write_tum(root / f"{cam}_{obj}.tum", new_times[keep], T[keep])
+            doc["poses"][cam][obj] = f"{cam}_{obj}.tum"
+    return write_session_yaml(root / "session.yaml", doc)
+
+
+def baseline_by_hand(session, path):
+    """The loop a user would write: render_session, read each frame, h5py gzip-4 writes of rgb,
+    depth and mask (one frame per chunk), one thread. Returns seconds."""
+    from pipelines.render import render_session
+    t0 = time.perf_counter()
+    with h5py.File(path, "w") as f:
+        for key, cam in session.cameras.items():
+            g = f.create_group(key)
+            H, W, n = cam.model.height, cam.model.width, len(cam)
+            ds = {name: g.create_dataset(name, shape=(n,) + shape, dtype=dtype, chunks=(1,) + shape,
+                                         compression="gzip", compression_opts=4)
+                  for name, shape, dtype in (("rgb", (H, W, 3), np.uint8), ("depth", (H, W), np.float32),
+                                             ("mask", (H, W), np.uint16))}
+            for k, i, fl in render_session(session, key, progress=False):
+                ds["rgb"][i] = read_rgb(cam.files[i], W, H)
+                ds["depth"][i] = fl.depth
+                ds["mask"][i] = fl.mask
+    return time.perf_counter() - t0
+
+
+def bench_realtime(root, repeat, loops):
+    from pipelines.dataset.writer import _worker_count
+    from pipelines.render import session_labels
+    cores = len(os.sched_getaffinity(0))
+    print(f"## (d) real-time factor: label + package a 30 fps 640×480 stereo session ({cores} cores, "
+          f"default compression {layout.DEFAULT_COMPRESSION}: {layout.COMPRESSIONS[layout.DEFAULT_COMPRESSION]['options']})\n")
+    print("| session | run | seconds | labelled frames/s | real-time factor | × baseline |")
+    print("|---|---|---:|---:|---:|---:|")
+    for n_loops in sorted({1, loops}):
+        session = read_session(sample_stereo_session(root / f"rt{n_loops}", n_loops))
+        frames = sum(len(c) for c in session.cameras.values())
+        runs = {"baseline: render_session + h5py gzip-4 by hand": None, "package workers=1": 1,
+                f"package workers=None ({_worker_count(None, frames)} here)": "default",
+                f"package workers={cores}": cores}
+        best = {}
+        for _ in range(repeat):
+            for name, w in runs.items():
+                if w is None:
+                    sec = baseline_by_hand(session, root / "by_hand.h5")
+                else:
+                    r = package_session(session, root / "rt.h5", labels=session_labels("pyrender"), progress=False,
+                                        workers=None if w == "default" else w)
+                    sec = r.seconds
+                best[name] = min(best.get(name, sec), sec)
+        base = best[next(iter(runs))]
+        recorded = frames / (len(next(iter(session.cameras.values()))) / FPS)
+        for name, sec in best.items():
+            fps = frames / sec
+            print(f"| {frames // 2} frames × 2 cameras ({frames / recorded:.0f} s) | {name} | {sec:.2f} | {fps:.1f} | "
+                  f"{fps / recorded:.2f} | {base / sec:.2f} |")
+    print("\nTarget: real-time factor ≥ 1 (≥ 60 labelled frames/s) on 2 cores.\n")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2, help="runs per figure, the best is shown")
+    ap.add_argument("--loops", type=int, default=5, help="(d): the longer session plays the 2 s sequence N times")
+    ap.add_argument("--only", choices=["packager", "loader", "realtime"], action="append",
+                    help="run only these parts (repeatable; default all)")
     args = ap.parse_args(argv)
+    parts = set(args.only or ("packager", "loader", "realtime"))
     print(f"# training sets: packager and loader (python {platform.python_version()}, h5py {h5py.__version__}, "
           f"HDF5 {h5py.version.hdf5_version}, {os.cpu_count()} CPUs)\n")
     with tempfile.TemporaryDirectory(prefix="ambfpp-bench-dataset-") as tmp:
         root = Path(tmp)
-        t0 = time.perf_counter()
-        session, labels, arrays = make_data(root)
-        print(f"(data made in {time.perf_counter() - t0:.1f} s)\n")
-        bench_packager(root, session, labels, arrays, args.repeat)
-        bench_loader(root, args.repeat)
+        if parts & {"packager", "loader"}:
+            t0 = time.perf_counter()
+            session, labels, arrays = make_data(root)
+            print(f"(data made in {time.perf_counter() - t0:.1f} s)\n")
+            bench_packager(root, session, labels, arrays, args.repeat)
+        if "loader" in parts:
+            bench_loader(root, args.repeat)
+        if "realtime" in parts:
+            bench_realtime(root, args.repeat, args.loops)
 
 
 if __name__ == "__main__":

@@ -289,10 +289,23 @@ def _render(args):
 
 
 def _package(args):
-    from .dataset.writer import package_session
     from .render import session_labels
-    res = package_session(args.session, args.output, compression=args.compression, shard_frames=args.shard_frames,
-                          resume=args.resume, labels=session_labels(args.backend), progress=not args.no_progress)
+    if len(args.session) > 1 or args.scheduler or args.dask_workers:
+        from .dataset.distributed import package_sessions
+        for flag, value in (("--shard-frames", args.shard_frames), ("--workers", args.workers)):
+            if value:
+                raise AmbfppError(f"{flag}: on Dask every task writes one shard of --frames-per-task frames of one "
+                                  f"camera in one process; leave {flag} out")
+        res = package_sessions(args.session, args.output, labels=session_labels(args.backend),
+                               scheduler=args.scheduler, n_workers=args.dask_workers,
+                               frames_per_task=args.frames_per_task, compression=args.compression,
+                               rectify=args.rectify, resume=args.resume, progress=not args.no_progress)
+        print(res.summary())
+        return
+    from .dataset.writer import package_session
+    res = package_session(args.session[0], args.output, compression=args.compression, shard_frames=args.shard_frames,
+                          resume=args.resume, labels=session_labels(args.backend), progress=not args.no_progress,
+                          workers=args.workers, rectify=args.rectify)
     print(res.summary())
 
 
@@ -313,8 +326,18 @@ def _dataset_verify(args):
 
 def _dataset_export_bop(args):
     from .dataset.tools import export_bop
+    meshes = None
+    if args.mesh:
+        meshes = {}
+        for spec in args.mesh:
+            name, sep, file = spec.partition("=")
+            if not sep or not name or not file:
+                raise AmbfppError(f"--mesh: expected NAME=FILE (an object name and its mesh file), got {spec!r}")
+            if name in meshes:
+                raise AmbfppError(f"--mesh: object {name!r} given twice")
+            meshes[name] = file
     res = export_bop(args.path, args.out, camera_key=args.camera, split=args.split, image_format=args.format,
-                     depth_scale=args.depth_scale)
+                     depth_scale=args.depth_scale, session=args.session, meshes=meshes, undistort=args.undistort)
     print(res.summary())
 
 
@@ -565,13 +588,29 @@ def build_parser():
     rn.set_defaults(func=_render)
 
     pk = sub.add_parser("package", help="render labels for a session and write one HDF5 training set")
-    pk.add_argument("session", help="session.yaml (or its folder)")
-    pk.add_argument("-o", "--output", required=True, help="HDF5 file to write (train.h5)")
+    pk.add_argument("session", nargs="+", help="session.yaml (or its folder); several: packaged on Dask")
+    pk.add_argument("-o", "--output", required=True,
+                    help="HDF5 file to write (train.h5); with several sessions or --scheduler: the output folder "
+                         "(per session a master <session folder>.h5 and its shards)")
     pk.add_argument("--compression", choices=["gzip", "lzf", "blosc-lz4", "zstd", "none"], default="gzip",
-                    help="gzip (default, any HDF5 reader), lzf, blosc-lz4 / zstd (readers need hdf5plugin), none")
+                    help="gzip (default: level 1 with shuffle, any HDF5 reader), lzf, blosc-lz4 / zstd (readers "
+                         "need hdf5plugin), none")
     pk.add_argument("--shard-frames", type=_int_in(1, 10 ** 9), help="write shards of N frames plus a virtual-dataset master")
     pk.add_argument("--resume", action="store_true", help="continue an interrupted run")
     pk.add_argument("--backend", choices=["pyrender", "raycast"], default="pyrender", help="label renderer")
+    pk.add_argument("--workers", type=_int_in(1, 4096), metavar="N",
+                    help="label worker processes (default: the cores but one, at most one per 100 frames; "
+                         "1: everything in one process)")
+    pk.add_argument("--rectify", metavar="STEREO_YAML",
+                    help="store rectified frames (R1/P1, R2/P2 of this stereo YAML) with labels rendered for the "
+                         "rectified cameras (K = P[:, :3], no distortion)")
+    pk.add_argument("--scheduler", metavar="ADDRESS",
+                    help="Dask scheduler to run on (tcp://host:8786); default with several sessions: a LocalCluster "
+                         "on this machine")
+    pk.add_argument("--dask-workers", type=_int_in(1, 4096), metavar="N",
+                    help="worker processes of the LocalCluster (default: the cores)")
+    pk.add_argument("--frames-per-task", type=_int_in(1, 10 ** 9), default=300, metavar="N",
+                    help="on Dask: frames of one camera per task and shard (default 300)")
     pk.add_argument("--no-progress", action="store_true", help="no progress bar")
     pk.set_defaults(func=_package)
 
@@ -582,13 +621,20 @@ def build_parser():
     dv = dsub.add_parser("verify", help="shapes, NaN, quaternions, mask ids, every chunk readable (exit 2 if broken)")
     dv.add_argument("path")
     dv.set_defaults(func=_dataset_verify)
-    db = dsub.add_parser("export-bop", help="write the BOP layout (scene_camera/gt/gt_info, rgb, depth, mask_visib)")
+    db = dsub.add_parser("export-bop", help="write the BOP layout (models, scene_camera/gt/gt_info, rgb, depth, mask_visib)")
     db.add_argument("path")
     db.add_argument("--out", required=True, help="BOP dataset folder")
     db.add_argument("--camera", help="camera key (default: all)")
     db.add_argument("--split", type=_plain_name, default="train", help="split name (default train)")
     db.add_argument("--format", choices=["png", "jpg"], default="png", help="rgb image format")
     db.add_argument("--depth-scale", type=_bounded(0, 1e6), default=0.1, help="mm per depth PNG unit (default 0.1)")
+    dm = db.add_mutually_exclusive_group()
+    dm.add_argument("--session", help="session.yaml (or folder) the file was packaged from: its meshes become "
+                                      "models/obj_XXXXXX.ply (mm) + models_info.json")
+    dm.add_argument("--mesh", action="append", metavar="NAME=FILE",
+                    help="an object's mesh file, in the units the file recorded (repeat for every object)")
+    db.add_argument("--undistort", action="store_true",
+                    help="remap images, depth and masks to the pinhole camera with the same K (cam_K)")
     db.set_defaults(func=_dataset_export_bop)
 
     _add_extensions(sub)

@@ -56,6 +56,7 @@ import importlib, json, sys
 import pipelines.dataset as D
 ds = D.FrameDataset(sys.argv[1], "left")
 item = ds[6]
+batch = D.loader.collate([ds[i] for i in (0, 6)])
 loaded = sorted(m for m in %r if m in sys.modules)
 missing = []
 for m in ("cv2", "scipy", "yaml", "open3d", "hdf5plugin"):
@@ -70,7 +71,8 @@ except D.loader.DatasetError as e:
     blosc = str(e)
 print(json.dumps({"loaded": loaded, "missing": missing, "n": len(ds), "blosc": blosc,
                   "rgb": int(item["rgb"].astype("int64").sum()), "depth": float(item["depth"].sum()),
-                  "T": item["objects"]["drill"]["T_cam_obj"].tolist(), "bbox": item["objects"]["phantom"]["bbox"].tolist()}))
+                  "T": item["objects"]["drill"]["T_cam_obj"].tolist(), "bbox": item["objects"]["phantom"]["bbox"].tolist(),
+                  "batch": list(batch["mask"].shape), "mask": str(item["mask"].dtype)}))
 """ % (HEAVY,)
 
 
@@ -87,6 +89,7 @@ def test_loader_runs_with_only_numpy_and_h5py(bare_python, files):
     assert r["depth"] == float(item["depth"].sum())
     assert np.array_equal(r["T"], item["objects"]["drill"]["T_cam_obj"])
     assert r["bbox"] == item["objects"]["phantom"]["bbox"].tolist()
+    assert r["batch"] == [2, 120, 160] and r["mask"] == "int64"
     assert "blosc-lz4" in r["blosc"] and "pip install hdf5plugin" in r["blosc"]
 
 
@@ -154,13 +157,15 @@ def test_fields_transform_and_errors(files, tmp_path):
     full = FrameDataset(files["gzip"], "left")[1]
     assert set(full) == set(FRAME_FIELDS) | {"objects"} and set(full["objects"]["drill"]) == set(OBJECT_FIELDS)
     assert np.array_equal(item["rgb"], full["rgb"].mean(axis=2)) and item["time"] == full["time"]
-    assert full["rgb"].dtype == np.uint8 and full["depth"].dtype == np.float32 and full["mask"].dtype == np.uint16
+    assert full["rgb"].dtype == np.uint8 and full["depth"].dtype == np.float32 and full["mask"].dtype == np.int64
     assert ds.object_ids == {"drill": 1, "phantom": 2} and ds.keypoint_names == {"drill": ["tip"], "phantom": []}
     with h5py.File(files["gzip"], "r") as f:
         assert np.array_equal(ds.camera_info["K"], f["cameras/left"].attrs["K"])
     assert ds.attrs["objects"] == {"drill": 1, "phantom": 2} and ds.attrs["schema_version"] == 1
     rows = FrameDataset(files["gzip"], "left", fields=("rgb",))[2]
     assert set(rows) == {"rgb"}
+    both = FrameDataset(files["gzip"], "left", fields=["mask", "objects"])[1]       # "objects": every object field
+    assert set(both) == {"mask", "objects"} and set(both["objects"]["phantom"]) == set(OBJECT_FIELDS)
     with pytest.raises(DatasetError, match="unknown field.*'rgbd'"):
         FrameDataset(files["gzip"], fields=("rgbd",))
     with pytest.raises(DatasetError, match="no camera 'right'.*cameras: left"):
@@ -173,3 +178,130 @@ def test_fields_transform_and_errors(files, tmp_path):
         FrameDataset(tmp_path / "plain.h5")
     with pytest.raises(DatasetError, match="cannot open as HDF5"):
         FrameDataset(REPO / "pyproject.toml")
+
+
+# --------------------------------------------------------------------------- mask dtype, stereo pairs, batching
+from pipelines.dataset.loader import StereoPairDataset, collate  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def stereo_file(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stereo")
+    session = write_synthetic_session(root / "sess", n_frames=5, size=(96, 72), stereo=True, untracked=(2,))
+    return package_session(session, root / "st.h5", labels=sphere_labels, progress=False).path
+
+
+def test_mask_dtype_is_selectable_and_the_file_keeps_uint16(files):
+    stored = h5py.File(files["gzip"], "r")["cameras/left/mask"]
+    assert stored.dtype == np.uint16
+    raw = stored[3]
+    for dt in (None, "uint16", np.int32, "uint8"):
+        ds = FrameDataset(files["gzip"], "left", fields=("mask",), **({} if dt is None else {"mask_dtype": dt}))
+        m = ds[3]["mask"]
+        assert m.dtype == np.dtype(dt or "int64") and ds.mask_dtype == m.dtype
+        assert np.array_equal(m, raw) and raw.max() > 0
+    with pytest.raises(DatasetError, match="mask_dtype: expected an integer numpy dtype.*float32"):
+        FrameDataset(files["gzip"], "left", mask_dtype="float32")
+    with pytest.raises(DatasetError, match="mask_dtype: expected an integer numpy dtype.*'mask'"):
+        FrameDataset(files["gzip"], "left", mask_dtype="mask")
+    with h5py.File(files["gzip"], "r") as f:
+        assert json.loads(f.attrs["objects"]) == {"drill": 1, "phantom": 2}
+
+
+def test_mask_dtype_too_small_for_the_ids_is_refused(tmp_path):
+    import yaml
+    session = write_synthetic_session(tmp_path / "sess", n_frames=2, size=(64, 48))
+    doc = yaml.safe_load(session.read_text())
+    doc["objects"]["phantom"]["id"] = 300
+    session.write_text(yaml.safe_dump(doc))
+    path = package_session(session, tmp_path / "ids.h5", labels=sphere_labels, progress=False).path
+    with pytest.raises(DatasetError, match="mask_dtype uint8 cannot hold mask id 300"):
+        FrameDataset(path, "left", mask_dtype="uint8")
+    ds = FrameDataset(path, "left", mask_dtype="int16")
+    assert ds.object_ids["phantom"] == 300 and 300 in np.unique(ds[0]["mask"]) and ds[0]["mask"].dtype == np.int16
+
+
+def test_stereo_pairs_hold_both_cameras_and_the_extrinsics(stereo_file):
+    pairs = StereoPairDataset(stereo_file)
+    assert len(pairs) == 5 and pairs.cameras == ("left", "right")
+    left, right = FrameDataset(stereo_file, "left"), FrameDataset(stereo_file, "right")
+    with h5py.File(stereo_file, "r") as f:
+        T_rl = f["stereo/T_right_left"][()]
+    for i in (0, 2, -1):
+        p = pairs[i]
+        assert set(p) == {"left", "right", "stereo"}
+        assert_items_equal(p["left"], left[i])
+        assert_items_equal(p["right"], right[i])
+        assert p["left"]["time"] == p["right"]["time"]
+        assert np.array_equal(p["stereo"]["T_right_left"], T_rl) and p["stereo"]["baseline_m"] == pytest.approx(0.06)
+        assert np.allclose(p["stereo"]["R"] @ np.zeros(3) + p["stereo"]["T"], T_rl[:3, 3])
+    # the labels agree with the extrinsics: T_right_obj = T_right_left @ T_left_obj
+    p = pairs[1]
+    for name in ("drill", "phantom"):
+        assert np.allclose(T_rl @ p["left"]["objects"][name]["T_cam_obj"], p["right"]["objects"][name]["T_cam_obj"],
+                           atol=1e-9)
+    swapped = StereoPairDataset(stereo_file, left="right", right="left", fields=["rgb"], mask_dtype="uint16")
+    assert_items_equal(swapped[3]["left"], {"rgb": right[3]["rgb"]})
+    times = StereoPairDataset(stereo_file, fields=["time"], transform=lambda p: p["right"]["time"] - p["left"]["time"])
+    assert [times[i] for i in range(5)] == [0.0] * 5
+    copy = pickle.loads(pickle.dumps(pairs))
+    assert_items_equal(copy[4]["right"], right[4])
+    with pytest.raises(DatasetError, match="same camera 'left'"):
+        StereoPairDataset(stereo_file, left="left", right="left")
+    with pytest.raises(DatasetError, match="no camera 'middle'"):
+        StereoPairDataset(stereo_file, right="middle")
+
+
+def test_stereo_pairs_refuse_unpaired_frames(stereo_file, tmp_path):
+    import shutil
+    bad = tmp_path / "unpaired.h5"
+    shutil.copy(stereo_file, bad)
+    with h5py.File(bad, "r+") as f:
+        f["cameras/right/time"][3] += 0.004
+    with pytest.raises(DatasetError, match="frame 3 of 'left'.*4.000 ms apart.*time_tolerance 1 ms"):
+        StereoPairDataset(bad)
+    assert len(StereoPairDataset(bad, time_tolerance=0.01)) == 5
+    with pytest.raises(DatasetError, match="no camera 'right'"):
+        StereoPairDataset(files_left_only(tmp_path))
+
+
+def files_left_only(tmp_path):
+    session = write_synthetic_session(tmp_path / "mono", n_frames=2, size=(64, 48))
+    return package_session(session, tmp_path / "mono.h5", labels=sphere_labels, progress=False).path
+
+
+def test_numpy_batching(stereo_file):
+    ds = FrameDataset(stereo_file, "left")
+    items = [ds[i] for i in (4, 0, 2)]
+    b = collate(items)
+    assert b["rgb"].shape == (3, 72, 96, 3) and b["rgb"].dtype == np.uint8
+    assert b["mask"].shape == (3, 72, 96) and b["mask"].dtype == np.int64 and b["time"].shape == (3,)
+    assert b["objects"]["drill"]["T_cam_obj"].shape == (3, 4, 4)
+    assert b["objects"]["phantom"]["keypoints_px"].shape == (3, 0, 2)
+    assert b["objects"]["drill"]["present"].tolist() == [True, True, False]
+    for k, item in enumerate(items):
+        assert np.array_equal(b["depth"][k], item["depth"]) and b["time"][k] == item["time"]
+    pb = collate([StereoPairDataset(stereo_file)[i] for i in range(2)])
+    assert pb["right"]["rgb"].shape == (2, 72, 96, 3) and pb["stereo"]["T_right_left"].shape == (2, 4, 4)
+    with pytest.raises(DatasetError, match="no items"):
+        collate([])
+    with pytest.raises(DatasetError, match="rgb: shapes differ"):
+        collate([items[0], {**items[1], "rgb": items[1]["rgb"][:10]}])
+    with pytest.raises(DatasetError, match="items differ at objects/drill"):
+        collate([items[0], {**items[1], "objects": {**items[1]["objects"], "drill": {}}}])
+
+
+def test_torch_dataloader(stereo_file):
+    torch = pytest.importorskip("torch")
+    ds = FrameDataset(stereo_file, "left")
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, num_workers=2, shuffle=False)
+    batches = list(loader)
+    assert [len(b["time"]) for b in batches] == [2, 2, 1]
+    b = batches[0]
+    assert b["mask"].dtype == torch.int64 and tuple(b["rgb"].shape) == (2, 72, 96, 3)
+    assert torch.nn.functional.cross_entropy(torch.zeros(2, 3, 72, 96), b["mask"].clamp(max=2)).item() > 0
+    assert np.array_equal(b["depth"][1].numpy(), ds[1]["depth"])
+    assert b["objects"]["drill"]["T_cam_obj"].shape == (2, 4, 4) and b["objects"]["drill"]["present"].dtype == torch.bool
+    pairs = torch.utils.data.DataLoader(StereoPairDataset(stereo_file), batch_size=5, num_workers=2)
+    pb = next(iter(pairs))
+    assert tuple(pb["right"]["mask"].shape) == (5, 72, 96) and tuple(pb["stereo"]["T_right_left"].shape) == (5, 4, 4)

@@ -15,6 +15,7 @@ import pytest
 
 from pipelines.cli import main
 from pipelines.dataset import package_session, verify_dataset
+from pipelines.dataset import writer
 from pipelines.dataset.writer import _fletcher_ok, fletcher32
 from pipelines.errors import DatasetError
 from pipelines.samples.synthetic_dataset import sphere_labels, write_synthetic_session
@@ -180,17 +181,26 @@ def test_resume_refuses_a_partial_file_that_does_not_open(session_path, tmp_path
 
 # --------------------------------------------------------------------------- disk full
 def fail_writes_after(monkeypatch, n_writes, code=errno.ENOSPC):
-    """Make h5py dataset writes raise OSError(code) from the (n_writes + 1)-th on, as a full disk does."""
+    """Make h5py dataset writes and the packager's direct chunk writes (image chunks compressed in
+    its threads) raise OSError(code) from the (n_writes + 1)-th on, as a full disk does."""
     calls = []
-    real = h5py.Dataset.__setitem__
+    real_setitem, real_chunk = h5py.Dataset.__setitem__, writer._write_chunk
 
-    def setitem(self, key, value):
-        calls.append(self.name)
+    def count(name):
+        calls.append(name)
         if len(calls) > n_writes:
             raise OSError(code, f"Can't synchronously write data (file write failed: errno = {code}, "
                                 f"error message = '{os.strerror(code)}')")
-        return real(self, key, value)
+
+    def setitem(self, key, value):
+        count(self.name)
+        return real_setitem(self, key, value)
+
+    def write_chunk(dsid, offset, data, mask):
+        count(h5py.h5i.get_name(dsid).decode())
+        return real_chunk(dsid, offset, data, mask)
     monkeypatch.setattr(h5py.Dataset, "__setitem__", setitem)
+    monkeypatch.setattr(writer, "_write_chunk", write_chunk)
     return calls
 
 

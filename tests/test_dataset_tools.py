@@ -112,8 +112,10 @@ def test_verify_names_a_damaged_or_missing_shard_and_an_unfinished_file(session_
 
 
 def test_dataset_info_summarises_the_file(packaged, session_path, tmp_path):
+    from pipelines.dataset import layout
     text = dataset_info(packaged["gzip"])
-    for s in ("AMBF++ training set", "compression: gzip (level 4, shuffle, fletcher32); readable by plain h5py",
+    level = layout.COMPRESSIONS["gzip"]["options"]["level"]
+    for s in ("AMBF++ training set", f"compression: gzip (level {level}, shuffle, fletcher32); readable by plain h5py",
               "objects (mask id): drill 1, phantom 2", "camera left: 6 frames, 200×150 px",
               "drill (id 1): pose in 5/6 frames", "baseline 60.00 mm", "quaternion_order: xyzw", "units: length m, time s",
               "rgb            (6, 150, 200, 3)"):
@@ -138,8 +140,16 @@ def test_export_bop_layout_units_and_masks(packaged, tmp_path):
     gt = json.loads((scene / "scene_gt.json").read_text())
     info = json.loads((scene / "scene_gt_info.json").read_text())
     assert sorted(cam, key=int) == [str(i) for i in range(6)] and gt.keys() == info.keys() == cam.keys()
-    assert set(cam["0"]) == {"cam_K", "depth_scale"} and cam["0"]["depth_scale"] == 0.1
+    assert set(cam["0"]) == {"cam_K", "depth_scale", "cam_R_w2c", "cam_t_w2c"} and cam["0"]["depth_scale"] == 0.1
     assert np.array_equal(np.reshape(cam["0"]["cam_K"], (3, 3)), ds.camera_info["K"])
+    # stereo: the world is the left camera; the right scene's w2c is T_right_left (t in mm)
+    assert np.array_equal(np.reshape(cam["0"]["cam_R_w2c"], (3, 3)), np.eye(3)) and cam["0"]["cam_t_w2c"] == [0, 0, 0]
+    cam_r = json.loads((res.scenes["right"] / "scene_camera.json").read_text())["3"]
+    with h5py.File(packaged["gzip"], "r") as f:
+        T_rl = f["stereo/T_right_left"][()]
+    assert np.allclose(np.reshape(cam_r["cam_R_w2c"], (3, 3)), T_rl[:3, :3])
+    assert np.allclose(cam_r["cam_t_w2c"], T_rl[:3, 3] * 1e3)
+    assert not (out / "models").exists() and any("no models/" in w for w in res.warnings)
     for i in range(6):
         item = ds[i]
         present = [n for n in ("drill", "phantom") if item["objects"][n]["present"]]
@@ -343,3 +353,167 @@ def test_the_export_writes_nothing_when_a_chunk_fails_after_verify(packaged, tmp
         export_bop(packaged["gzip"], tmp_path / "a" / "bop")
     assert str(e.value).startswith(f"{packaged['gzip']}: cannot read") and "\n" not in str(e.value)
     assert not (tmp_path / "a").exists()
+
+
+# --------------------------------------------------------------------------- BOP models and undistortion
+from pipelines.dataset.tools import model_diameter, model_info  # noqa: E402
+from pipelines.render import session_labels  # noqa: E402
+
+
+def test_model_diameter_is_the_largest_vertex_distance(rng=np.random.default_rng(3)):
+    for P in (rng.normal(size=(300, 3)) * [30, 10, 5],                          # hull path
+              np.column_stack([rng.uniform(-1, 1, (50, 2)), np.zeros(50)]),       # flat: Qhull refuses
+              np.array([[0.0, 0, 0], [3, 4, 0]])):
+        brute = np.sqrt(((P[:, None] - P[None]) ** 2).sum(axis=2)).max()
+        assert model_diameter(P) == pytest.approx(brute, rel=1e-12)
+    info = model_info(np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10.0]]) + [1, -2, 3])
+    assert info == pytest.approx({"diameter": 10 * 2 ** 0.5, "min_x": 1, "min_y": -2, "min_z": 3,
+                                  "size_x": 10, "size_y": 10, "size_z": 10})
+
+
+def _read_ply_header(path):
+    lines = []
+    with open(path, "rb") as fh:
+        while (line := fh.readline().decode().strip()) != "end_header":
+            lines.append(line)
+    return lines
+
+
+def test_export_bop_models_in_mm(packaged, session_path, tmp_path):
+    import trimesh
+    from pipelines.io.mesh import load_mesh
+    out = tmp_path / "bop"
+    res = export_bop(packaged["gzip"], out, camera_key="left", session=session_path)
+    assert sorted(res.models) == [1, 2] and not any("models" in w for w in res.warnings)
+    info = json.loads((out / "models" / "models_info.json").read_text())
+    assert sorted(info) == ["1", "2"]
+    for oid, name in ((1, "drill"), (2, "phantom")):
+        ply = out / "models" / f"obj_{oid:06d}.ply"
+        assert res.models[oid] == ply
+        head = _read_ply_header(ply)
+        # the element and property forms bop_toolkit's inout.load_ply parses (types float / uchar / int)
+        assert head[:2] == ["ply", "format ascii 1.0"]
+        assert [h for h in head if h.startswith(("element", "property"))] == [
+            "element vertex 4", "property float x", "property float y", "property float z", "property float nx",
+            "property float ny", "property float nz", "element face 4", "property list uchar int vertex_indices"]
+        mesh = trimesh.load(ply, process=False)                      # an independent reader
+        src = load_mesh(Path(session_path).parent / "meshes" / f"{name}.ply", "mm")
+        assert np.allclose(mesh.vertices, np.asarray(src.vertices) * 1e3, atol=1e-6)     # mm, as rendered
+        assert np.array_equal(mesh.faces, np.asarray(src.triangles))
+        assert np.allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1, atol=1e-5)
+        V = np.asarray(mesh.vertices)
+        assert info[str(oid)]["diameter"] == pytest.approx(np.sqrt(((V[:, None] - V[None]) ** 2).sum(2)).max(), rel=1e-6)
+        assert info[str(oid)]["size_x"] == pytest.approx(np.ptp(V[:, 0]), rel=1e-6)
+        assert info[str(oid)]["min_z"] == pytest.approx(V[:, 2].min(), abs=1e-6)
+    meta = json.loads((out / "ambfpp_export.json").read_text())
+    assert meta["models"] == {"1": "models/obj_000001.ply", "2": "models/obj_000002.ply"}
+    # exporting into the folder again replaces models/ whole (a stale model goes) and leaves no staging
+    (out / "models" / "obj_000009.ply").write_text("stale")
+    export_bop(packaged["gzip"], out, camera_key="right", session=session_path)
+    assert sorted(p.name for p in (out / "models").iterdir()) == ["models_info.json", "obj_000001.ply", "obj_000002.ply"]
+    assert not [p for p in out.iterdir() if p.name.startswith(".")] and (out / "train" / "000002").is_dir()
+    # the same from mesh files (units: the file's mesh_scale, mm here)
+    meshes = {n: Path(session_path).parent / "meshes" / f"{n}.ply" for n in ("drill", "phantom")}
+    again = export_bop(packaged["gzip"], tmp_path / "b2", camera_key="left", meshes=meshes)
+    assert (tmp_path / "b2" / "models" / "obj_000002.ply").read_bytes() == (out / "models" / "obj_000002.ply").read_bytes()
+    with pytest.raises(DatasetError, match="no mesh for phantom"):
+        export_bop(packaged["gzip"], tmp_path / "b3", meshes={"drill": meshes["drill"]})
+    with pytest.raises(DatasetError, match="no object.*tool"):
+        export_bop(packaged["gzip"], tmp_path / "b3", meshes={**meshes, "tool": meshes["drill"]})
+    assert not (tmp_path / "b3").exists()
+
+
+def test_export_bop_refuses_a_session_that_does_not_match(packaged, session_path, tmp_path):
+    import yaml
+    other = tmp_path / "other"
+    shutil.copytree(Path(session_path).parent, other)
+    doc = yaml.safe_load((other / "session.yaml").read_text())
+    doc["objects"]["phantom"]["id"] = 7
+    (other / "session.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(DatasetError, match="object phantom has id 7, the training set .* 2"):
+        export_bop(packaged["gzip"], tmp_path / "bop", session=other / "session.yaml")
+    doc["objects"]["phantom"]["id"] = 2
+    doc["objects"]["phantom"]["units"] = "m"
+    (other / "session.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(DatasetError, match="phantom's mesh scale is 1.0, the training set's 0.001"):
+        export_bop(packaged["gzip"], tmp_path / "bop", session=other)
+    assert not (tmp_path / "bop").exists()
+
+
+def _distorted_session(root, dist):
+    """A 320×240 session whose objects (60 mm tetrahedra) sit off the optical axis, where lens
+    distortion moves them by several pixels, with distortion coefficients ``dist``."""
+    from pipelines.io import CameraModel, read_tum, write_camera_yaml, write_tum
+    path = write_synthetic_session(root, n_frames=3, size=(320, 240), untracked=())
+    tetra = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n" \
+            "element face 4\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n60 0 0\n0 60 0\n0 0 60\n" \
+            "3 0 2 1\n3 0 1 3\n3 0 3 2\n3 1 2 3\n"
+    for name, shift in (("drill", [0.05, 0.05, 0.0]), ("phantom", [-0.10, -0.06, 0.0])):
+        (root / "meshes" / f"{name}.ply").write_text(tetra)
+        tr = read_tum(root / "poses" / f"left_{name}.tum")
+        T = tr.T.copy()
+        T[:, :3, 3] += shift
+        write_tum(root / "poses" / f"left_{name}.tum", tr.times, T)
+    K = np.array([[400.0, 0, 161.3], [0, 400.0, 118.4], [0, 0, 1]])
+    write_camera_yaml(root / "calib" / "left.yaml", CameraModel(K, dist, 320, 240, name="left"))
+    return path
+
+
+def _centroid(m):
+    ys, xs = np.nonzero(m)
+    return np.array([xs.mean(), ys.mean()])
+
+
+def test_export_bop_undistort_matches_a_pinhole_render(tmp_path):
+    labels = session_labels("raycast")
+    raw = package_session(_distorted_session(tmp_path / "raw", [-0.35, 0.12, 0.001, -0.001, 0.0]), tmp_path / "raw.h5",
+                          labels=labels, progress=False).path
+    pin = package_session(_distorted_session(tmp_path / "pin", [0.0] * 5), tmp_path / "pin.h5", labels=labels,
+                          progress=False).path
+    res = export_bop(raw, tmp_path / "und", undistort=True, session=tmp_path / "raw")
+    plain = export_bop(raw, tmp_path / "dist")
+    assert res.undistorted and not any("distorted" in w for w in res.warnings) and any("distorted" in w for w in plain.warnings)
+    scene, dscene = res.scenes["left"], plain.scenes["left"]
+    cam = json.loads((scene / "scene_camera.json").read_text())["0"]
+    truth = FrameDataset(pin, "left")
+    assert np.array_equal(np.reshape(cam["cam_K"], (3, 3)), truth.camera_info["K"])
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    moved = []
+    for i in range(3):
+        item = truth[i]
+        depth = cv2.imread(str(scene / "depth" / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED) * cam["depth_scale"]
+        for gt_id, name in enumerate(("drill", "phantom")):
+            o, inf = item["objects"][name], info[str(i)][gt_id]
+            want = item["mask"] == truth.object_ids[name]
+            got = cv2.imread(str(scene / "mask_visib" / f"{i:06d}_{gt_id:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            raw_m = cv2.imread(str(dscene / "mask_visib" / f"{i:06d}_{gt_id:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            assert want.sum() > 300
+            assert (want & got).sum() / (want | got).sum() >= 0.9
+            assert np.abs(_centroid(got) - _centroid(want)).max() <= 0.3
+            moved.append(np.abs(_centroid(raw_m) - _centroid(want)).max())
+            both = want & got
+            assert np.median(np.abs(depth[both] - item["depth"][both] * 1e3)) <= 0.5            # mm
+            assert inf["px_count_visib"] == got.sum() and inf["bbox_visib"][:2] == [int(np.nonzero(got)[1].min()),
+                                                                                   int(np.nonzero(got)[0].min())]
+            assert inf["px_count_all"] == pytest.approx(int(o["px_count_all"]), rel=0.05)
+            assert np.abs(np.array(inf["bbox_obj"]) - o["bbox_obj"]).max() <= 2
+            assert inf["visib_fract"] == pytest.approx(float(o["visib_fract"]), abs=0.05)
+    assert max(moved) > 3 and np.median(moved) > 1       # without undistort: where the distorted camera saw them
+    meta = json.loads((tmp_path / "und" / "ambfpp_export.json").read_text())
+    assert meta["undistorted"] == ["left"] and any("estimated" in n for n in meta["notes"])
+
+
+def test_export_bop_cli_models_and_undistort(packaged, session_path, tmp_path, capsys):
+    from pipelines.cli import main
+    out = tmp_path / "bop"
+    assert main(["dataset", "export-bop", str(packaged["gzip"]), "--out", str(out), "--camera", "left",
+                 "--session", str(session_path), "--undistort"]) == 0
+    text = capsys.readouterr().out
+    assert "2 models" in text and "(undistorted)" in text
+    assert (out / "models" / "obj_000001.ply").exists() and (out / "models" / "models_info.json").exists()
+    assert main(["dataset", "export-bop", str(packaged["gzip"]), "--out", str(tmp_path / "b2"),
+                 "--mesh", "drill"]) == 2
+    assert "--mesh: expected NAME=FILE" in capsys.readouterr().err
+    assert main(["dataset", "export-bop", str(packaged["gzip"]), "--out", str(tmp_path / "b2"),
+                 "--mesh", f"drill={Path(session_path).parent / 'meshes' / 'drill.ply'}"]) == 2
+    assert "no mesh for phantom" in capsys.readouterr().err

@@ -121,7 +121,7 @@ def test_file_attributes_document_the_layout(session_path, packaged):
                                    ("mask", (10, 240, 320), np.uint16)):
             ds = g[name]
             assert ds.shape == shape and ds.dtype == dtype and ds.chunks == (1,) + shape[1:]
-            assert ds.compression == "gzip" and ds.compression_opts == 4 and ds.fletcher32
+            assert ds.compression == "gzip" and ds.compression_opts == 1 and ds.fletcher32
             assert ds.shuffle == (np.dtype(dtype).itemsize > 1)
         og = g["objects/drill"]
         assert og.attrs["id"] == 1 and json.loads(og.attrs["keypoint_names"]) == ["tip"]

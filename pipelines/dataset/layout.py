@@ -25,13 +25,25 @@ Root attributes::
     complete         bool: True once every frame is written (a ``.partial`` file says False)
     shard_frames     frames per shard, 0 for a single file;  shards  JSON [shard file names]
                      (master only); in a shard: shard_index, shard_count
+    part             "" for every frame of the session's cameras, else JSON {"cameras": [keys],
+                     "frames": [first, end]} (end null: to the last frame): the file holds those
+                     rows only (``package_part``; each camera's ``first_frame`` and ``n_frames``
+                     say where they sit), and ``cameras`` lists the part's cameras
+    rectification    "" for frames stored as recorded, else JSON {"source" (stereo YAML name),
+                     "left_camera", "right_camera", "R1", "P1", "R2", "P2", "images", "labels"}:
+                     ``package --rectify``: the frames were rectified when packaged
+                     (cv2.initUndistortRectifyMap + cv2.remap, bilinear, black outside the
+                     recorded frame) and the labels rendered for the rectified cameras
     layout           this text
 
 ``/cameras/<key>/`` (one group per session camera; N = that camera's frame count).
 Attributes: ``K`` (3, 3) and ``distortion`` (n,) of the stored images (rectified frames:
 ``P[:, :3]`` and zeros), ``distortion_model``, ``P`` (3, 4), ``R`` (3, 3) as in the camera
-YAML, ``image_size`` [W, H], ``rectified``, ``n_frames`` N, ``first_frame`` (index of row 0
-in the camera's full frame list: 0 except in a shard), ``frames_done`` (rows written).
+YAML (rectified by the packager: R1/P1 or R2/P2 of the stereo YAML), ``image_size`` [W, H],
+``rectified`` (the stored frames are rectified: recorded so, or by the packager, see the root
+attribute ``rectification``; T_cam_obj is then in the rectified camera's frame, [R|0] T_cam_obj),
+``n_frames`` N, ``first_frame`` (index of row 0 in the camera's full frame list: 0 except in a
+shard or a part), ``frames_done`` (rows written).
 
 =================  =====================  ==================================================
 dataset            dtype, shape           meaning
@@ -63,16 +75,23 @@ keypoints_visible  bool (N, K)            inside the image and not hidden
 
 ``/stereo/`` (only when the session has a stereo calibration): ``T_right_left`` (4, 4),
 ``R`` (3, 3), ``T`` (3,) (p_right = R p_left + T, m), ``baseline_m`` (scalar); attributes
-``left_camera``, ``right_camera``.
+``left_camera``, ``right_camera``. In a file rectified by the packager they relate the rectified
+cameras: R = R2 R R1ᵀ (identity up to rounding), T = R2 T.
 
 Storage: rgb, depth and mask are chunked one frame per chunk; the other per-frame datasets
 in blocks of up to 256 frames, uncompressed. Every per-frame dataset carries the Fletcher-32
 checksum filter, so a damaged chunk fails to read instead of returning wrong values.
-Compression of the image datasets: ``gzip`` (level 4, byte shuffle for depth and mask;
-the default, readable by any HDF5 reader), ``lzf`` (h5py's, with shuffle), ``blosc-lz4``
+Compression of the image datasets: ``gzip`` (level 1, byte shuffle for depth and mask;
+the default, readable by any HDF5 reader: h5py and numpy are all a trainer needs), ``lzf``
+(h5py's, with shuffle; only h5py reads it), ``blosc-lz4``
 (blosc's own shuffle) and ``zstd`` (level 3, with shuffle) through ``hdf5plugin``
 (readers need ``import hdf5plugin``; :mod:`pipelines.dataset.loader` does it when the file
-says so), ``none``.
+says so), ``none``. Why gzip level 1 is the default: on the sample session's 640×480
+frames it compresses rgb + depth + mask in 20–22 ms a frame on one core against 36 ms at level 4,
+for files 5 % larger (0.71 against 0.67 MB a frame), and lzf is no faster there (18–25 ms) with
+files 25 % larger; the default must stay readable without hdf5plugin, which rules out blosc and
+zstd. The packager compresses gzip chunks in threads and stores them with
+``write_direct_chunk``; they read back as HDF5's own gzip chunks do.
 """
 
 import json
@@ -98,7 +117,7 @@ CONVENTIONS = {
 
 #: the compression names package_session accepts: filter, whether readers need hdf5plugin
 COMPRESSIONS = {
-    "gzip": {"filter": "gzip", "options": {"level": 4}, "shuffle": True, "requires": []},
+    "gzip": {"filter": "gzip", "options": {"level": 1}, "shuffle": True, "requires": []},
     "lzf": {"filter": "lzf", "options": {}, "shuffle": True, "requires": []},
     "blosc-lz4": {"filter": "blosc", "options": {"cname": "lz4", "clevel": 5, "shuffle": "byte"},
                   "shuffle": False, "requires": ["hdf5plugin"]},

@@ -3,14 +3,23 @@
 Imports only numpy and h5py (and ``hdf5plugin``, lazily, when a file says it needs it), so a
 training machine without OpenGL, open3d, OpenCV, scipy or PyYAML can load the data:
 
-    >>> from pipelines.dataset import FrameDataset
+    >>> from pipelines.dataset.loader import FrameDataset, StereoPairDataset, collate
     >>> ds = FrameDataset("train.h5", camera="left")
-    >>> item = ds[0]          # {"rgb": (H, W, 3) uint8, "depth", "mask", "time", ...,
+    >>> item = ds[0]          # {"rgb": (H, W, 3) uint8, "depth", "mask" (H, W) int64, "time", ...,
     ...                       #  "objects": {"drill": {"T_cam_obj": (4, 4), ...}, ...}}
+    >>> batch = collate([ds[i] for i in (0, 1, 2)])   # the same dict, arrays stacked: (3, H, W, 3) ...
+    >>> pairs = StereoPairDataset("train.h5", left="left", right="right")
+    >>> pair = pairs[0]       # {"left": item of camera left, "right": item of camera right,
+    ...                       #  "stereo": {"T_right_left", "R", "T", "baseline_m"}} (when the file has /stereo)
 
-The file is opened lazily, once per process (keyed by ``os.getpid()``), so the dataset can be
+Masks are stored as uint16 on disk; items carry them as ``mask_dtype`` (default int64, what
+PyTorch losses and ``torch.as_tensor`` take; pass ``mask_dtype="uint16"`` to keep the stored type).
+
+The file is opened lazily, once per process (keyed by ``os.getpid()``), so the datasets can be
 handed to ``multiprocessing`` workers or a PyTorch ``DataLoader`` with ``num_workers > 0``:
-pickling it keeps the path and the options, never the h5py handle.
+pickling keeps the path and the options, never the h5py handle. Items hold numpy arrays and
+numpy scalars only, nested in dicts, so torch's default collate batches them as they are, and
+:func:`collate` does the same with numpy alone.
 """
 
 import contextlib
@@ -20,12 +29,17 @@ import os
 from pathlib import Path
 
 import h5py
+import numpy as np
 
 from ..errors import DatasetError, FileFormatError
 from .layout import FRAME_DATASETS, IMAGE_DATASETS, OBJECT_DATASETS, SCHEMA, SCHEMA_VERSION, root_attrs_json
 
 FRAME_FIELDS = tuple(FRAME_DATASETS)
 OBJECT_FIELDS = tuple(OBJECT_DATASETS)
+#: shorthand in ``fields``: every object field (the item key they arrive under)
+OBJECTS_FIELD = "objects"
+#: the mask dtype of items unless told otherwise (the file stores uint16)
+DEFAULT_MASK_DTYPE = "int64"
 
 
 #: root attributes every training set carries (the writer sets them before the first frame)
@@ -222,6 +236,40 @@ def _text(value):
     return value.decode() if isinstance(value, bytes) else str(value)
 
 
+def _fields(fields):
+    """The tuple of per-frame and per-object field names ``fields`` asks for (None: all;
+    ``"objects"``: every object field); DatasetError naming the unknown ones."""
+    if fields is None:
+        return FRAME_FIELDS + OBJECT_FIELDS
+    if isinstance(fields, str):
+        fields = (fields,)
+    out = []
+    for name in fields:
+        for f in (OBJECT_FIELDS if name == OBJECTS_FIELD else (name,)):
+            if f not in out:
+                out.append(f)
+    unknown = [f for f in out if f not in FRAME_FIELDS and f not in OBJECT_FIELDS]
+    if unknown:
+        raise DatasetError(f"unknown field(s) {', '.join(map(repr, unknown))}; expected some of "
+                           f"{', '.join(FRAME_FIELDS + OBJECT_FIELDS)} or {OBJECTS_FIELD!r} (every object field)")
+    return tuple(out)
+
+
+def _mask_dtype(path, mask_dtype, largest_id):
+    """np.dtype of ``mask_dtype``: an integer type that holds every mask id of the file (up to
+    ``largest_id``); DatasetError otherwise."""
+    try:
+        dt = np.dtype(mask_dtype)
+    except TypeError:
+        raise DatasetError(f"mask_dtype: expected an integer numpy dtype (e.g. 'int64', 'uint16'), "
+                           f"got {mask_dtype!r}") from None
+    if dt.kind not in "iu":
+        raise DatasetError(f"mask_dtype: expected an integer numpy dtype (e.g. 'int64', 'uint16'), got {dt}")
+    if np.iinfo(dt).max < largest_id:
+        raise DatasetError(f"{path}: mask_dtype {dt} cannot hold mask id {largest_id} (max {np.iinfo(dt).max})")
+    return dt
+
+
 class FrameDataset:
     """Map-style dataset of one camera's frames in a training set.
 
@@ -229,30 +277,26 @@ class FrameDataset:
     (``/cameras/<camera>``). fields: names to load, from FRAME_FIELDS (rgb, depth, mask, time,
     source_index) and OBJECT_FIELDS (present, T_cam_obj, quaternion_xyzw, translation_m,
     visib_fract, px_count_visib, px_count_all, bbox, bbox_obj, keypoints_px,
-    keypoints_visible), the latter for every object; None loads all. transform: a callable
-    applied to each item before it is returned.
+    keypoints_visible), the latter for every object; ``"objects"`` stands for every object
+    field; None loads all. transform: a callable applied to each item before it is returned.
+    mask_dtype: integer numpy dtype of ``item["mask"]`` (default int64; the file stores uint16,
+    pass "uint16" to keep it; a type too small for the file's mask ids is refused).
 
     ``ds[i]`` returns a dict of numpy values: the frame fields, and ``"objects"`` →
     {object name → {field → array}} (shapes and units in :mod:`pipelines.dataset.layout`).
     The small per-frame datasets are read into memory once per process; images are read
     frame by frame. Attributes: ``camera``, ``object_ids`` {name: mask id},
     ``keypoint_names`` {name: [names]}, ``camera_info`` (K, P, R, distortion,
-    distortion_model, image_size, rectified), ``attrs`` (root attributes, JSON decoded).
+    distortion_model, image_size, rectified), ``attrs`` (root attributes, JSON decoded),
+    ``mask_dtype``, ``times`` (N,) frame times (s).
     """
 
-    def __init__(self, path, camera="left", fields=None, transform=None):
+    def __init__(self, path, camera="left", fields=None, transform=None, mask_dtype=DEFAULT_MASK_DTYPE):
         self.path = os.fspath(path)
         self.camera = str(camera)
-        if fields is None:
-            fields = FRAME_FIELDS + OBJECT_FIELDS
-        fields = tuple(fields)
-        unknown = [f for f in fields if f not in FRAME_FIELDS and f not in OBJECT_FIELDS]
-        if unknown:
-            raise DatasetError(f"unknown field(s) {', '.join(map(repr, unknown))}; expected some of "
-                               f"{', '.join(FRAME_FIELDS + OBJECT_FIELDS)}")
+        self.fields = _fields(fields)
         if transform is not None and not callable(transform):
             raise DatasetError(f"transform must be callable, got {type(transform).__name__}")
-        self.fields = fields
         self.transform = transform
         self._file = self._pid = None
         with open_training_set(self.path) as f, h5_errors(self.path):
@@ -262,7 +306,8 @@ class FrameDataset:
             if self.camera not in cameras:
                 raise DatasetError(f"{self.path}: no camera {self.camera!r} (cameras: {', '.join(cameras) or 'none'})")
             g = f["cameras"][self.camera]
-            self._n = int(g["time"].shape[0])
+            self.times = g["time"][()]
+            self._n = int(self.times.shape[0])
             self.attrs = {k: self._attr(f.attrs, k) for k in f.attrs}
             self.camera_info = {k: self._attr(g.attrs, k) for k in
                                 ("K", "P", "R", "distortion", "distortion_model", "image_size", "rectified")
@@ -272,6 +317,7 @@ class FrameDataset:
                                sorted(objects, key=lambda n: int(objects[n].attrs["id"]))}
             self.keypoint_names = {name: list(self._attr(objects[name].attrs, "keypoint_names"))
                                    for name in self.object_ids}
+        self.mask_dtype = _mask_dtype(self.path, mask_dtype, max(self.object_ids.values(), default=0))
 
     @staticmethod
     def _attr(attrs, key):
@@ -328,17 +374,23 @@ class FrameDataset:
         self._file = self._pid = None
 
     # ------------------------------------------------------------------ items
-    def __getitem__(self, index):
+    def _index(self, index):
         try:
             i = operator.index(index)
         except TypeError:
-            raise TypeError(f"FrameDataset indices must be integers, got {type(index).__name__}") from None
+            raise TypeError(f"{type(self).__name__} indices must be integers, got {type(index).__name__}") from None
         if i < 0:
             i += self._n
         if not 0 <= i < self._n:
             raise IndexError(f"frame {index} out of range for {self._n} frames")
+        return i
+
+    def __getitem__(self, index):
+        i = self._index(index)
         self._ensure_open()
         item = {k: ds[i] for k, ds in self._images.items()}
+        if "mask" in item and item["mask"].dtype != self.mask_dtype:
+            item["mask"] = item["mask"].astype(self.mask_dtype)
         item.update({k: a[i].copy() for k, a in self._small.items()})
         if self._objects and next(iter(self._objects.values())):
             item["objects"] = {name: {k: a[i].copy() for k, a in fields.items()}
@@ -348,3 +400,109 @@ class FrameDataset:
     def __repr__(self):
         return (f"FrameDataset({self.path!r}, camera={self.camera!r}, {self._n} frames, "
                 f"objects={list(self.object_ids)})")
+
+
+#: largest |t_left - t_right| (s) StereoPairDataset accepts between frames of the same index
+STEREO_TIME_TOLERANCE_S = 1e-3
+
+
+class StereoPairDataset:
+    """Map-style dataset of stereo pairs: item ``i`` holds frame ``i`` of both cameras.
+
+    path: the .h5 file. left, right: camera keys (None: the file's ``/stereo`` attributes
+    ``left_camera`` / ``right_camera``, else "left" / "right"). fields, mask_dtype: as
+    :class:`FrameDataset`, for both cameras. transform: a callable applied to each pair item.
+    time_tolerance: largest |time_left − time_right| (s) of a pair (default 1 ms); the two
+    cameras must have the same frame count and frame times within it (DatasetError naming the
+    first frame that is not), None skips the time check.
+
+    ``ds[i]`` returns ``{"left": item, "right": item}`` (each a :class:`FrameDataset` item, under
+    the keys "left" and "right" whatever the camera keys are) and, when the file has ``/stereo``,
+    ``"stereo"``: {"T_right_left" (4, 4), "R" (3, 3), "T" (3,) (p_right = R p_left + T, m),
+    "baseline_m"} (float64; the same for every item, so a batch repeats it). Attributes:
+    ``left``, ``right`` (the two :class:`FrameDataset`), ``cameras`` (the two keys),
+    ``stereo`` (the same dict, or None).
+    """
+
+    def __init__(self, path, left=None, right=None, fields=None, transform=None, mask_dtype=DEFAULT_MASK_DTYPE,
+                 time_tolerance=STEREO_TIME_TOLERANCE_S):
+        path = os.fspath(path)
+        if transform is not None and not callable(transform):
+            raise DatasetError(f"transform must be callable, got {type(transform).__name__}")
+        with open_training_set(path) as f, h5_errors(path):
+            st = f.get("stereo")
+            self.stereo = None
+            if isinstance(st, h5py.Group):
+                self.stereo = {k: np.asarray(st[k][()], np.float64) for k in ("T_right_left", "R", "T", "baseline_m")
+                               if k in st}
+                left = left if left is not None else (_text(st.attrs.get("left_camera", "")) or None)
+                right = right if right is not None else (_text(st.attrs.get("right_camera", "")) or None)
+        left, right = left if left is not None else "left", right if right is not None else "right"
+        if left == right:
+            raise DatasetError(f"{path}: left and right are the same camera {left!r}")
+        self.left = FrameDataset(path, left, fields, None, mask_dtype)
+        self.right = FrameDataset(path, right, fields, None, mask_dtype)
+        self.cameras = (self.left.camera, self.right.camera)
+        self.path, self.transform = path, transform
+        nl, nr = len(self.left), len(self.right)
+        if nl != nr:
+            raise DatasetError(f"{path}: cameras {left!r} and {right!r} have {nl} and {nr} frames; a stereo pair "
+                               "dataset needs the same frames in both")
+        if time_tolerance is not None:
+            dt = np.abs(self.left.times - self.right.times)
+            bad = np.flatnonzero(~(dt <= float(time_tolerance)))
+            if bad.size:
+                i = int(bad[0])
+                raise DatasetError(f"{path}: frame {i} of {left!r} (t = {self.left.times[i]:.6f} s) and of {right!r} "
+                                   f"(t = {self.right.times[i]:.6f} s) are {dt[i] * 1e3:.3f} ms apart, more than "
+                                   f"time_tolerance {float(time_tolerance) * 1e3:g} ms ({bad.size} such frame(s))")
+
+    def __len__(self):
+        return len(self.left)
+
+    def __getitem__(self, index):
+        i = self.left._index(index)
+        item = {"left": self.left[i], "right": self.right[i]}
+        if self.stereo is not None:
+            item["stereo"] = {k: v.copy() for k, v in self.stereo.items()}
+        return self.transform(item) if self.transform is not None else item
+
+    def close(self):
+        """Close this process's file handles (they reopen on the next item)."""
+        self.left.close()
+        self.right.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self):
+        return (f"StereoPairDataset({self.path!r}, left={self.cameras[0]!r}, right={self.cameras[1]!r}, "
+                f"{len(self)} pairs, stereo={'yes' if self.stereo is not None else 'no'})")
+
+
+def collate(items):
+    """Batch items of :class:`FrameDataset` / :class:`StereoPairDataset` with numpy alone (what
+    torch's default collate does, without torch): a list of equally structured dicts → one dict
+    with every leaf stacked along a new first axis (arrays (B, ...), scalars (B,)). DatasetError
+    for an empty list or items whose keys or shapes differ."""
+    items = list(items)
+    if not items:
+        raise DatasetError("collate: no items to batch")
+
+    def merge(values, where):
+        first = values[0]
+        if isinstance(first, dict):
+            keys = list(first)
+            for v in values[1:]:
+                if not isinstance(v, dict) or list(v) != keys:
+                    raise DatasetError(f"collate: items differ at {where or 'the top level'} "
+                                       f"(keys {keys} and {list(v) if isinstance(v, dict) else type(v).__name__})")
+            return {k: merge([v[k] for v in values], f"{where}/{k}" if where else k) for k in keys}
+        arrays = [np.asarray(v) for v in values]
+        if any(a.shape != arrays[0].shape for a in arrays):
+            raise DatasetError(f"collate: {where}: shapes differ ({sorted({a.shape for a in arrays})})")
+        return np.stack(arrays)
+    return merge(items, "")

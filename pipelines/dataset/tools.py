@@ -2,12 +2,26 @@
 chunk (:func:`verify_dataset`) and an export to the BOP layout (:func:`export_bop`).
 
 BOP (Hodaň et al., "BOP: Benchmark for 6D Object Pose Estimation", ECCV 2018; format as in
-bop_toolkit's docs/bop_datasets_format.md, BOP-scenewise): per scene ``scene_camera.json``
-(``cam_K`` row-major, ``depth_scale``: depth PNG × depth_scale = mm), ``scene_gt.json``
-(``obj_id``, ``cam_R_m2c`` row-major, ``cam_t_m2c`` in mm), ``scene_gt_info.json``
-(``bbox_obj``, ``bbox_visib``, ``px_count_all``, ``px_count_valid``, ``px_count_visib``,
-``visib_fract``), ``rgb/{im_id:06d}.png|jpg``, ``depth/{im_id:06d}.png`` (uint16) and
-``mask_visib/{im_id:06d}_{gt_id:06d}.png``.
+bop_toolkit's docs/bop_datasets_format.md, BOP-scenewise), what :func:`export_bop` writes:
+
+* ``camera.json`` (``camera_<key>.json`` for several cameras): cx, cy, fx, fy, width, height,
+  depth_scale;
+* ``models/obj_{obj_id:06d}.ply`` (ASCII PLY: x y z in mm, nx ny nz, triangles; bop_toolkit
+  ``inout.load_ply`` reads it) and ``models/models_info.json`` (per obj_id: diameter, min_x,
+  min_y, min_z, size_x, size_y, size_z, mm), when the meshes are given (session or files);
+* per scene ``<split>/<scene_id:06d>/``: ``scene_camera.json`` (``cam_K`` row-major,
+  ``depth_scale``: depth PNG × depth_scale = mm, and for a stereo file ``cam_R_w2c`` row-major
+  / ``cam_t_w2c`` mm with the world = the left camera), ``scene_gt.json`` (``obj_id`` = mask
+  id, ``cam_R_m2c`` row-major, ``cam_t_m2c`` in mm), ``scene_gt_info.json`` (``bbox_obj``,
+  ``bbox_visib`` x, y, w, h; ``px_count_all``, ``px_count_valid``, ``px_count_visib``,
+  ``visib_fract``), ``rgb/{im_id:06d}.png|jpg``, ``depth/{im_id:06d}.png`` (uint16) and
+  ``mask_visib/{im_id:06d}_{gt_id:06d}.png`` (gt_id: the entry's index in scene_gt.json).
+
+Not written: ``mask/`` (full silhouettes: the training set holds the visible masks only),
+``scene_gt_coco.json``, ``view_level``, ``models_eval/``, ``dataset_info.md`` and the test
+target lists (train data; nothing here to evaluate against), the models' symmetries (unknown
+from a mesh alone). ``px_count_all`` / ``bbox_obj`` count the silhouette inside the image
+(BOP's calc_gt_info also counts the part outside it); ``px_count_valid`` = ``px_count_all``.
 """
 
 import json
@@ -467,17 +481,22 @@ def verify_dataset(path):
 @dataclass
 class BopExport:
     """Result of export_bop: ``out_dir``, ``scenes`` {camera: scene folder}, ``n_images``,
-    ``n_instances`` (ground-truth entries), ``warnings`` (e.g. distorted images)."""
+    ``n_instances`` (ground-truth entries), ``models`` {obj_id: PLY path} (empty when no meshes
+    were given), ``undistorted`` (bool), ``warnings`` (e.g. distorted images, no models)."""
 
     out_dir: Path
     scenes: dict
     n_images: int
     n_instances: int
     warnings: list = field(default_factory=list)
+    models: dict = field(default_factory=dict)
+    undistorted: bool = False
 
     def summary(self):
+        models = f", {len(self.models)} models" if self.models else ", no models"
         lines = [f"{self.out_dir}: BOP scenes {', '.join(f'{k} → {p.name}' for k, p in self.scenes.items())}, "
-                 f"{self.n_images} images, {self.n_instances} object instances"]
+                 f"{self.n_images} images{' (undistorted)' if self.undistorted else ''}, "
+                 f"{self.n_instances} object instances{models}"]
         return "\n".join(lines + [f"warning: {w}" for w in self.warnings])
 
 
@@ -516,13 +535,228 @@ def _imwrite(path, image, params=()):
         raise DatasetError(f"{path}: cannot write (disk full or not writable?)")
 
 
-def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
+# ---- object models (models/obj_XXXXXX.ply in mm, models_info.json)
+def model_diameter(points):
+    """Largest distance between two of ``points`` (n, 3), in their units: the BOP model
+    ``diameter`` (bop_toolkit misc.calc_pts_diameter, exact). The farthest pair lies on the
+    convex hull, so only hull vertices are compared (scipy's Qhull; all points when the hull is
+    degenerate, e.g. a flat mesh), in blocks to bound memory."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(P) < 2:
+        return 0.0
+    try:
+        from scipy.spatial import ConvexHull, QhullError
+        try:
+            P = P[ConvexHull(P).vertices]
+        except (QhullError, ValueError):
+            pass                                  # coplanar / collinear: compare every point
+    except ImportError:
+        pass
+    best, block = 0.0, max(1, 4_000_000 // len(P))
+    for a in range(0, len(P), block):
+        d = ((P[a:a + block, None, :] - P[None, :, :]) ** 2).sum(axis=2)
+        best = max(best, float(d.max()))
+    return math.sqrt(best)
+
+
+def model_info(vertices_mm):
+    """The models_info.json entry of a model (vertices (n, 3) in mm): ``diameter`` (largest
+    vertex distance), ``min_x``, ``min_y``, ``min_z`` (corner of the axis-aligned 3-D box) and
+    ``size_x``, ``size_y``, ``size_z`` (its extent), all mm, as bop_toolkit's
+    scripts/calc_model_info.py computes them."""
+    V = np.asarray(vertices_mm, np.float64)
+    lo, size = V.min(axis=0), V.max(axis=0) - V.min(axis=0)
+    return {"diameter": model_diameter(V), "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
+            "size_x": float(size[0]), "size_y": float(size[1]), "size_z": float(size[2])}
+
+
+def write_ply_mm(path, vertices_mm, normals, faces, comments=()):
+    """Write a triangle mesh as an ASCII PLY the BOP toolkit reads (bop_toolkit inout.load_ply):
+    ``element vertex`` with float x y z (mm, 6 decimals) and nx ny nz (unit normals), ``element
+    face`` with ``property list uchar int vertex_indices``; ``comments`` become header comment
+    lines. Written to a temporary file and renamed into place (pipelines.io.atomic_write)."""
+    from ..io import atomic_write
+    V = np.asarray(vertices_mm, np.float64).reshape(-1, 3)
+    N = np.asarray(normals, np.float64).reshape(-1, 3)
+    F = np.asarray(faces, np.int64).reshape(-1, 3)
+    if len(N) != len(V):
+        raise DatasetError(f"{path}: {len(N)} normals for {len(V)} vertices")
+    head = ["ply", "format ascii 1.0"] + [f"comment {c}" for c in comments] + [
+        f"element vertex {len(V)}", "property float x", "property float y", "property float z",
+        "property float nx", "property float ny", "property float nz",
+        f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    vert = "\n".join(" ".join(f"{x:.6f}" for x in row[:3]) + " " + " ".join(f"{x:.6f}" for x in row[3:])
+                     for row in np.hstack([V, N]))
+    face = "\n".join(f"3 {a} {b} {c}" for a, b, c in F)
+    atomic_write(path, "\n".join(head) + "\n" + vert + ("\n" if len(V) else "") + face + ("\n" if len(F) else ""))
+    return Path(path)
+
+
+def _units_of(scale, where):
+    from ..io import UNIT_SCALE
+    units = next((u for u, s in UNIT_SCALE.items() if abs(s - float(scale)) <= 1e-12 * max(s, 1.0)), None)
+    if units is None:
+        raise DatasetError(f"{where}: mesh_scale {scale} is none of the known units ({', '.join(UNIT_SCALE)})")
+    return units
+
+
+def _mesh_sources(path, f, session, meshes, warnings):
+    """{object name: (mesh file, units)} of the file's objects, from ``session`` (session.yaml or
+    its folder, or a :class:`pipelines.io.session_yaml.Session`) or ``meshes`` {name: file}
+    (units from the file's ``mesh_scale``); {} when neither is given. The training set records
+    each object's mesh file name and scale, not the mesh: a session whose objects, ids, mesh
+    file names or scales differ from the file's is refused; one whose hash differs (changed
+    since packaging) adds a warning."""
+    if session is None and meshes is None:
+        return {}
+    if session is not None and meshes is not None:
+        raise DatasetError("pass the session or the meshes, not both")
+    objects = L.root_attrs_json(f.attrs, "objects")
+    first = f["cameras"][L.root_attrs_json(f.attrs, "cameras")[0]]["objects"]
+    recorded = {n: (_text(first[n].attrs.get("mesh_file", "")), float(first[n].attrs.get("mesh_scale", 1.0)))
+                for n in objects}
+    out = {}
+    if meshes is not None:
+        unknown = sorted(set(meshes) - set(objects))
+        missing = sorted(set(objects) - set(meshes))
+        if unknown or missing:
+            raise DatasetError(f"{path}: meshes: " + "; ".join(
+                ([f"no object(s) {', '.join(unknown)} in the file"] if unknown else [])
+                + ([f"no mesh for {', '.join(missing)}"] if missing else []))
+                + f" (objects: {', '.join(objects)})")
+        for name, mesh in meshes.items():
+            out[name] = (Path(mesh), _units_of(recorded[name][1], f"{path}: object {name}"))
+        return out
+    from ..io.session_yaml import Session, read_session
+    s = session if isinstance(session, Session) else read_session(session)
+    where = f"session {s.folder if hasattr(s, 'folder') else session}"
+    for name, oid in objects.items():
+        obj = s.objects.get(name)
+        if obj is None:
+            raise DatasetError(f"{where}: no object {name!r}, which the training set {path} has "
+                               f"(session objects: {', '.join(s.objects) or 'none'})")
+        mesh_file, scale = recorded[name]
+        if int(obj.id) != int(oid):
+            raise DatasetError(f"{where}: object {name} has id {obj.id}, the training set {path} {oid}")
+        if mesh_file and Path(obj.mesh).name != mesh_file:
+            raise DatasetError(f"{where}: object {name}'s mesh is {Path(obj.mesh).name}, the training set {path} "
+                               f"was made with {mesh_file}")
+        if abs(float(obj.scale) - scale) > 1e-12:
+            raise DatasetError(f"{where}: object {name}'s mesh scale is {obj.scale}, the training set's {scale}")
+        out[name] = (Path(obj.mesh), _units_of(obj.scale, f"{where}: object {name}"))
+    if getattr(s, "hash", "") and s.hash != _text(f.attrs.get("session_hash", "")):
+        warnings.append(f"the session's hash differs from the training set's (changed since packaging?); models "
+                        f"are its current meshes")
+    return out
+
+
+def _write_models(models_dir, sources, objects):
+    """models/obj_{id:06d}.ply (mm) and models/models_info.json for every object; returns
+    {obj_id: PLY path}. Meshes are read as the renderer reads them (pipelines.io.mesh.load_mesh:
+    duplicated vertices merged, degenerate triangles removed, vertex normals computed)."""
+    from ..io.mesh import load_mesh
+    info, written = {}, {}
+    for name, (mesh_path, units) in sources.items():
+        oid = int(objects[name])
+        m = load_mesh(mesh_path, units)
+        V = np.asarray(m.vertices) * 1e3
+        N = np.asarray(m.vertex_normals)
+        ply = models_dir / f"obj_{oid:06d}.ply"
+        write_ply_mm(ply, V, N, np.asarray(m.triangles), comments=(f"ambfpp object {name}", "units mm",
+                                                                   f"source {Path(mesh_path).name}"))
+        info[oid] = model_info(V)
+        written[oid] = ply
+    _json_dump(models_dir / "models_info.json", {k: info[k] for k in sorted(info)})
+    return written
+
+
+# ---- undistortion (--undistort)
+def _undistort_maps(K, dist, W, H):
+    """(map_x, map_y) float32 (H, W) for cv2.remap: for each pixel of the pinhole image with the
+    same K (no distortion), the pixel of the distorted image it comes from (what cv2.undistort
+    uses, newCameraMatrix = K)."""
+    import cv2
+    return cv2.initUndistortRectifyMap(K, np.asarray(dist, np.float64), None, K, (W, H), cv2.CV_32FC1)
+
+
+def _undistort_px(points, K, dist):
+    """Distorted pixels (n, 2) → pixels of the pinhole image with the same K."""
+    import cv2
+    pts = np.asarray(points, np.float64).reshape(-1, 1, 2)
+    return cv2.undistortPoints(pts, K, np.asarray(dist, np.float64), P=K).reshape(-1, 2)
+
+
+def _area_scale(uv, K, dist):
+    """Pixel area of the pinhole image per pixel of the distorted image near distorted pixel
+    ``uv`` (|det| of the Jacobian of the undistortion, by central differences of ±0.5 px)."""
+    d = np.array([[0.5, 0], [-0.5, 0], [0, 0.5], [0, -0.5]]) + uv
+    p = _undistort_px(d, K, dist)
+    J = np.column_stack([p[0] - p[1], p[2] - p[3]])
+    return abs(float(np.linalg.det(J)))
+
+
+def _undistort_box(box, K, dist, W, H):
+    """x, y, w, h box of the distorted image → the box (clipped to the W×H image) that holds
+    the undistorted image of its region: the box of its undistorted outline (pixel edges,
+    16 samples a side). -1s stay -1s."""
+    x, y, w, h = (int(v) for v in box)
+    if w <= 0 or h <= 0:
+        return [-1, -1, -1, -1]
+    s = np.linspace(0.0, 1.0, 17)
+    x0, x1, y0, y1 = x - 0.5, x + w - 0.5, y - 0.5, y + h - 0.5
+    outline = np.concatenate([np.column_stack([x0 + s * (x1 - x0), np.full_like(s, y0)]),
+                              np.column_stack([x0 + s * (x1 - x0), np.full_like(s, y1)]),
+                              np.column_stack([np.full_like(s, x0), y0 + s * (y1 - y0)]),
+                              np.column_stack([np.full_like(s, x1), y0 + s * (y1 - y0)])])
+    p = _undistort_px(outline, K, dist)
+    # the pixels whose centres lie inside the outline's extent
+    u0, v0 = max(0, int(np.ceil(p[:, 0].min() - 1e-6))), max(0, int(np.ceil(p[:, 1].min() - 1e-6)))
+    u1, v1 = min(W - 1, int(np.floor(p[:, 0].max() + 1e-6))), min(H - 1, int(np.floor(p[:, 1].max() + 1e-6)))
+    if u1 < u0 or v1 < v0:
+        return [-1, -1, -1, -1]
+    return [u0, v0, u1 - u0 + 1, v1 - v0 + 1]
+
+
+def _mask_box(m):
+    """x, y, w, h of the True pixels of a boolean image, -1s when none."""
+    ys, xs = np.nonzero(m)
+    if not len(xs):
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+# ---- scenes
+def _world_pose(f, key):
+    """(cam_R_w2c row-major, cam_t_w2c mm) of camera ``key`` with the world = the stereo left
+    camera (p_cam = R p_world + t), or None when the file has no /stereo naming this camera."""
+    st = f.get("stereo")
+    if not isinstance(st, h5py.Group) or "T_right_left" not in st:
+        return None
+    if key == _text(st.attrs.get("left_camera", "")):
+        T = np.eye(4)
+    elif key == _text(st.attrs.get("right_camera", "")):
+        T = np.asarray(st["T_right_left"][()], np.float64)
+    else:
+        return None
+    return T[:3, :3].ravel().tolist(), (T[:3, 3] * 1e3).tolist()
+
+
+def _export_camera(f, key, scene_dir, image_format, depth_scale, objects, undistort):
+    """Write one camera's frames as a BOP scene (rgb/, depth/, mask_visib/, scene_camera.json,
+    scene_gt.json, scene_gt_info.json); returns (images, instances, camera.json dict).
+    undistort (the camera has distortion): images, depth and masks are remapped to the pinhole
+    camera with the same K (rgb bilinear as cv2.undistort, depth and mask nearest neighbour);
+    see export_bop for what that does to scene_gt_info."""
     import cv2
     g = f["cameras"][key]
     n = g["time"].shape[0]
+    W, H = (int(v) for v in g.attrs["image_size"])
     for sub in ("rgb", "depth", "mask_visib"):
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
     K = np.asarray(g.attrs["K"], float)
+    dist = np.asarray(g.attrs["distortion"], float)
+    maps = _undistort_maps(K, dist, W, H) if undistort else None
+    world = _world_pose(f, key)
     small = {o: {k: g["objects"][o][k][()] for k in ("present", "T_cam_obj", "bbox", "bbox_obj", "px_count_all",
                                                         "px_count_visib", "visib_fract")} for o in objects}
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
@@ -530,14 +764,22 @@ def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
     ext = ".jpg" if image_format == "jpg" else ".png"
     for i in range(n):
         rgb, depth, mask = g["rgb"][i], g["depth"][i], g["mask"][i]
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+        if maps is not None:
+            rgb = cv2.remap(rgb, *maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            depth = cv2.remap(depth, *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+            mask = cv2.remap(mask, *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
         _imwrite(scene_dir / "rgb" / f"{i:06d}{ext}", np.ascontiguousarray(rgb[:, :, ::-1]),
                  [cv2.IMWRITE_JPEG_QUALITY, 95] if ext == ".jpg" else [])
-        d = np.round(_depth_units(np.where(np.isfinite(depth) & (depth > 0), depth, 0), depth_scale))
+        d = np.round(_depth_units(depth, depth_scale))
         if not d.max(initial=0) <= 65535:          # checked on the whole file before: a guard
             raise DatasetError(f"camera {key} frame {i}: depth up to {depth.max():.3f} m does not fit a uint16 PNG at "
                                f"depth_scale {depth_scale} mm; pass a larger depth_scale (--depth-scale)")
         _imwrite(scene_dir / "depth" / f"{i:06d}.png", d.astype(np.uint16))
-        scene_camera[str(i)] = {"cam_K": K.ravel().tolist(), "depth_scale": float(depth_scale)}
+        cam = {"cam_K": K.ravel().tolist(), "depth_scale": float(depth_scale)}
+        if world is not None:
+            cam["cam_R_w2c"], cam["cam_t_w2c"] = world
+        scene_camera[str(i)] = cam
         gts, infos = [], []
         for oname, oid in objects.items():
             s = small[oname]
@@ -545,17 +787,32 @@ def _export_camera(f, key, scene_dir, image_format, depth_scale, objects):
                 continue
             T = s["T_cam_obj"][i]
             gts.append({"cam_R_m2c": T[:3, :3].ravel().tolist(), "cam_t_m2c": (T[:3, 3] * 1e3).tolist(), "obj_id": int(oid)})
-            infos.append({"bbox_obj": s["bbox_obj"][i].tolist(), "bbox_visib": s["bbox"][i].tolist(),
-                          "px_count_all": int(s["px_count_all"][i]), "px_count_valid": int(s["px_count_all"][i]),
-                          "px_count_visib": int(s["px_count_visib"][i]), "visib_fract": float(s["visib_fract"][i])})
+            visible = mask == oid
+            if maps is None:
+                info = {"bbox_obj": s["bbox_obj"][i].tolist(), "bbox_visib": s["bbox"][i].tolist(),
+                        "px_count_all": int(s["px_count_all"][i]), "px_count_visib": int(s["px_count_visib"][i]),
+                        "visib_fract": float(s["visib_fract"][i])}
+            else:
+                box = s["bbox_obj"][i]
+                n_all = 0
+                if int(s["px_count_all"][i]) > 0 and box[2] > 0:
+                    centre = [box[0] + (box[2] - 1) / 2, box[1] + (box[3] - 1) / 2]
+                    n_all = int(round(int(s["px_count_all"][i]) * _area_scale(centre, K, dist)))
+                n_vis = int(visible.sum())
+                n_all = max(n_all, n_vis)
+                info = {"bbox_obj": _undistort_box(box, K, dist, W, H), "bbox_visib": _mask_box(visible),
+                        "px_count_all": n_all, "px_count_visib": n_vis,
+                        "visib_fract": float(n_vis / n_all) if n_all else 0.0}
+            info["px_count_valid"] = info["px_count_all"]
+            infos.append({k: info[k] for k in ("bbox_obj", "bbox_visib", "px_count_all", "px_count_valid",
+                                               "px_count_visib", "visib_fract")})
             _imwrite(scene_dir / "mask_visib" / f"{i:06d}_{len(gts) - 1:06d}.png",
-                     np.where(mask == oid, 255, 0).astype(np.uint8))
+                     np.where(visible, 255, 0).astype(np.uint8))
         scene_gt[str(i)], scene_gt_info[str(i)] = gts, infos
         n_inst += len(gts)
     _json_dump(scene_dir / "scene_camera.json", scene_camera)
     _json_dump(scene_dir / "scene_gt.json", scene_gt)
     _json_dump(scene_dir / "scene_gt_info.json", scene_gt_info)
-    W, H = (int(v) for v in g.attrs["image_size"])
     cam_json = {"cx": K[0, 2], "cy": K[1, 2], "depth_scale": float(depth_scale), "fx": K[0, 0], "fy": K[1, 1],
                 "height": H, "width": W}
     return n, n_inst, cam_json
@@ -584,25 +841,29 @@ def _stage(out_dir):
 
 def _publish(stage, out_dir, split):
     """Move the staged export into ``out_dir``: the whole folder when ``out_dir`` is new; else the
-    top-level JSON files and each scene folder of ``split`` (a scene folder already there, from
-    an earlier export, is replaced whole; other splits and scenes stay)."""
+    top-level JSON files, ``models/`` (when this export wrote one; it replaces the old one whole)
+    and each scene folder of ``split`` (a scene folder already there, from an earlier export, is
+    replaced whole; other splits and scenes stay)."""
     if not out_dir.exists():
         os.rename(stage, out_dir)
         return
     (out_dir / split).mkdir(exist_ok=True)
-    for scene in sorted((stage / split).iterdir()) if (stage / split).is_dir() else []:
-        target = out_dir / split / scene.name
+    moves = [(scene, out_dir / split / scene.name)
+             for scene in (sorted((stage / split).iterdir()) if (stage / split).is_dir() else [])]
+    if (stage / "models").is_dir():
+        moves.append((stage / "models", out_dir / "models"))
+    for src, target in moves:
         if target.exists():
-            old = stage / f".old-{scene.name}"
-            os.rename(target, old)
-        os.rename(scene, target)
+            os.rename(target, stage / f".old-{target.parent.name}-{target.name}")
+        os.rename(src, target)
     for item in sorted(stage.iterdir()):
         if item.is_file():
             os.replace(item, out_dir / item.name)
     shutil.rmtree(stage)
 
 
-def export_bop(path, out_dir, camera_key=None, split="train", image_format="png", depth_scale=0.1):
+def export_bop(path, out_dir, camera_key=None, split="train", image_format="png", depth_scale=0.1, session=None,
+               meshes=None, undistort=False):
     """Export a training set to the BOP-scenewise layout (see the module docstring).
 
     path: the .h5 file; out_dir: the BOP dataset folder; camera_key: one camera, or None for
@@ -612,9 +873,30 @@ def export_bop(path, out_dir, camera_key=None, split="train", image_format="png"
     would overflow 65535 units or its nearest surface round to 0). Object ids are the mask ids;
     translations in mm; only objects with a pose in a frame are listed for it;
     ``px_count_valid`` = ``px_count_all`` (every pixel of a rendered silhouette has rendered
-    depth). Writes ``camera.json`` (one camera) or ``camera_<key>.json``, and
-    ``ambfpp_export.json`` (source, cameras ↔ scene ids, object names ↔ ids). Returns a
-    :class:`BopExport`.
+    depth). With a stereo file, scene_camera.json also has ``cam_R_w2c`` / ``cam_t_w2c`` (mm)
+    with the world = the left camera. Writes ``camera.json`` (one camera) or
+    ``camera_<key>.json``, and ``ambfpp_export.json`` (source, cameras ↔ scene ids, object
+    names ↔ ids, what was approximated). Returns a :class:`BopExport`.
+
+    Models: the training set records each object's mesh file name and scale, not the mesh, so
+    ``session`` (the session.yaml or its folder the file was packaged from, or a Session) or
+    ``meshes`` ({object name: mesh file}, in the units the file recorded) gives them; then
+    ``models/obj_{id:06d}.ply`` (ASCII PLY, mm, vertex normals, as the renderer read the mesh)
+    and ``models/models_info.json`` (diameter, min_x/y/z, size_x/y/z in mm) are written.
+    Without either, no models/ folder is written and a warning says so. A session whose
+    objects, ids, mesh file names or scales differ from the file's is refused.
+
+    undistort: the HDF5 holds what the camera saw (distorted images, labels rendered for the
+    distorted camera). With undistort=True every image is remapped to the pinhole camera with
+    the same K (``cam_K``; rgb bilinear as cv2.undistort, the masks and depth nearest
+    neighbour: depth is the camera-frame z of the same ray, so its values stay exact); the
+    labels are not re-rendered. scene_gt_info is then recomputed from the remapped mask for
+    ``bbox_visib`` and ``px_count_visib`` (exact for the remapped mask); ``px_count_all`` is
+    the stored count times the undistortion's pixel-area scale at the object's box centre,
+    ``bbox_obj`` the box of the undistorted outline of the stored box (holds the silhouette,
+    may be a pixel or two loose) and ``visib_fract`` their ratio: estimates, said so in
+    ambfpp_export.json. Pixels that no distorted pixel reaches are black, depth 0, mask 0. A
+    camera without distortion (e.g. rectified) is exported as it is.
 
     The file is checked first with :func:`verify_dataset` (the export refuses what verify
     refuses: one DatasetError naming the file and the first problem's dataset), and the export
@@ -635,37 +917,59 @@ def export_bop(path, out_dir, camera_key=None, split="train", image_format="png"
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise DatasetError(f"{out_dir}: exists and is not a folder; the output is the BOP dataset folder")
+    warnings = []
     with open_training_set(path) as f, h5_errors(path):
         cameras = L.root_attrs_json(f.attrs, "cameras")
         if camera_key is not None and camera_key not in cameras:
             raise DatasetError(f"{path}: no camera {camera_key!r} (cameras: {', '.join(cameras)})")
+        sources = _mesh_sources(path, f, session, meshes, warnings)
     report = verify_dataset(path)                # the export refuses what verify refuses
     if not report.ok:
         raise DatasetError(f"not exported: {report.error_line()}; see `ambfpp dataset verify {path}`")
     keys = cameras if camera_key is None else [camera_key]
     for key in keys:
         _check_depth_scale(path, key, report.depth_range.get(key, (math.inf, 0.0)), depth_scale)
+    if not sources:
+        warnings.append("no models/ written: the training set records mesh names, not meshes; pass the session "
+                        "(--session) or the meshes (--mesh NAME=FILE)")
     stage, made = _stage(out_dir)
     try:
         with open_training_set(path) as f, h5_errors(path):
             objects = L.root_attrs_json(f.attrs, "objects")
-            scenes, warnings, n_img, n_inst = {}, [], 0, 0
+            models = _write_models(stage / "models", sources, objects) if sources else {}
+            scenes, n_img, n_inst, undistorted = {}, 0, 0, []
             for key in keys:
                 scene = Path(split) / f"{cameras.index(key) + 1:06d}"
                 g = f["cameras"][key]
-                if np.any(np.asarray(g.attrs["distortion"]) != 0):
+                distorted = bool(np.any(np.asarray(g.attrs["distortion"]) != 0))
+                if distorted and not undistort:
                     warnings.append(f"camera {key}: the images are distorted ({_text(g.attrs['distortion_model'])} "
                                     f"{np.asarray(g.attrs['distortion']).round(6).tolist()}); BOP assumes a pinhole "
-                                    "camera")
-                ni, nk, cam_json = _export_camera(f, key, stage / scene, image_format, depth_scale, objects)
+                                    "camera (pass undistort / --undistort)")
+                if distorted and undistort:
+                    undistorted.append(key)
+                ni, nk, cam_json = _export_camera(f, key, stage / scene, image_format, depth_scale, objects,
+                                                  distorted and undistort)
                 _json_dump(stage / ("camera.json" if len(keys) == 1 else f"camera_{key}.json"), cam_json)
                 scenes[key], n_img, n_inst = out_dir / scene, n_img + ni, n_inst + nk
+            notes = ["px_count_valid = px_count_all (rendered depth)",
+                     "px_count_all and bbox_obj count the silhouette inside the image only (BOP's calc_gt_info "
+                     "also counts the part outside it)",
+                     "no mask/ folder: the training set holds the visible masks (mask_visib/), not each object's "
+                     "full silhouette"]
+            if undistorted:
+                notes.append(f"undistorted cameras {', '.join(undistorted)}: images remapped to the pinhole camera "
+                             "with the same K (rgb bilinear, depth and masks nearest); bbox_visib and px_count_visib "
+                             "from the remapped masks; px_count_all, bbox_obj and visib_fract estimated")
             _json_dump(stage / "ambfpp_export.json",
                        {"source": str(Path(path).resolve()), "session_hash": _text(f.attrs["session_hash"]),
                         "split": split, "scenes": {k: int(p.name) for k, p in scenes.items()}, "objects": objects,
-                        "units": {"cam_t_m2c": "mm", "depth": f"PNG value × {depth_scale} = mm"},
-                        "notes": "px_count_valid = px_count_all (rendered depth); no mask/ (full silhouettes) folder",
-                        "warnings": warnings})
+                        "models": {str(k): f"models/{p.name}" for k, p in models.items()},
+                        "mesh_sources": {n: str(Path(m).resolve()) for n, (m, _) in sources.items()},
+                        "undistorted": undistorted,
+                        "units": {"cam_t_m2c": "mm", "cam_t_w2c": "mm", "models": "mm",
+                                  "depth": f"PNG value × {depth_scale} = mm"},
+                        "notes": notes, "warnings": warnings})
         try:
             _publish(stage, out_dir, split)
         except OSError as e:
@@ -678,4 +982,5 @@ def export_bop(path, out_dir, camera_key=None, split="train", image_format="png"
             except OSError:
                 pass
         raise
-    return BopExport(out_dir, scenes, n_img, n_inst, warnings)
+    return BopExport(out_dir, scenes, n_img, n_inst, warnings,
+                     {k: out_dir / "models" / p.name for k, p in models.items()}, bool(undistorted))
