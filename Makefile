@@ -62,6 +62,7 @@ bench: setup
 	$(PY) bench/startup.py
 	$(PY) bench/dataset.py
 	$(PY) bench/loader.py
+	$(PY) bench/dask_package.py
 	$(PY) bench/render.py
 	$(PY) bench/plugin_latency.py
 	$(PY) bench/replay_load.py

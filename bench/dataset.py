@@ -11,8 +11,7 @@ included) and file size for gzip (the default), lzf, blosc-lz4, zstd and none, b
 h5py write of the same arrays (already decoded, in memory) with gzip level 4 and one frame per
 chunk, timed in the same run. Target: the fast option ≥ 3× the plain gzip-4 throughput at
 ≤ 1.3× its size.
-(c) FrameDataset random access (frames/s, every field) beside raw h5py slicing of the same
-datasets through open handles, same random order. Target: overhead ≤ 10 %.
+(The loader's speed is bench/loader.py.)
 
 (d) real-time factor: labelling (pyrender) + packaging a 30 fps 640×480 stereo session end to end
 with the default compression, ``workers=1`` and every core (``workers=None`` picks the cores, at
@@ -41,7 +40,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from pipelines.dataset import FrameDataset, layout, package_session
+from pipelines.dataset import layout, package_session
 from pipelines.samples.synthetic_dataset import sphere_labels, write_synthetic_session
 from pipelines.dataset.writer import read_rgb
 from pipelines.session import read_session
@@ -109,56 +108,43 @@ def bench_packager(root, session, labels, arrays, repeat):
     print()
 
 
-def raw_reader(path):
-    """Open handles to every per-frame dataset of camera left; returns (file, read(i) function)."""
-    f = h5py.File(path, "r")
-    g = f["cameras/left"]
-    frame = {k: g[k] for k in layout.FRAME_DATASETS}
-    objects = {o: {k: g["objects"][o][k] for k in layout.OBJECT_DATASETS} for o in g["objects"]}
-
-    def read(i):
-        item = {k: ds[i] for k, ds in frame.items()}
-        item["objects"] = {o: {k: ds[i] for k, ds in d.items()} for o, d in objects.items()}
-        return item
-    return f, read
-
-
-def timed(read, order):
-    t0 = time.perf_counter()
-    for i in order:
-        read(int(i))
-    return time.perf_counter() - t0
-
-
-def bench_loader(root, repeat):
-    import hdf5plugin  # noqa: F401  (the raw reader of the blosc file needs it too)
-    order = np.random.default_rng(7).integers(0, N_FRAMES, N_READS)
-    print(f"## (c) loader: {N_READS} random frames, every field (rgb, depth, mask, time, 11 per-object datasets × 2)\n")
-    print("| file | raw h5py frames/s | FrameDataset frames/s | overhead |")
-    print("|---|---:|---:|---:|")
-    for c in ("gzip", "lzf", "blosc-lz4"):
-        path = root / f"{c}.h5"
-        f, raw = raw_reader(path)
-        ds = FrameDataset(path, "left")
-        ds[0]
-        raw(0)
-        t_raw = min(timed(raw, order) for _ in range(repeat))
-        t_ds = min(timed(ds.__getitem__, order) for _ in range(repeat))
-        f.close()
-        ds.close()
-        print(f"| {c} | {N_READS / t_raw:.0f} | {N_READS / t_ds:.0f} | {100 * (t_ds / t_raw - 1):+.1f} % |")
-    print("\nTarget: overhead ≤ 10 %. (FrameDataset reads the small per-frame datasets once per process, so"
-          " only the three images are read per item.)\n")
+# --------------------------------------------------------------------------- (e) deflate encoders
+def bench_deflate(arrays, n=30):
+    """ms per frame (one core) and compressed size of rgb + depth + mask with the deflate encoders
+    the packager can use for its gzip chunks (byte shuffle first for depth and mask, as the file
+    declares): zlib level 4 (the old default), zlib level 1, ISA-L level 1 (the default's encoder
+    when python-isal is installed). Every stream is inflated again and compared."""
+    import zlib
+    from pipelines.dataset.writer import _deflate
+    encoders = {"zlib level 4": lambda b: zlib.compress(b, 4), "zlib level 1": lambda b: zlib.compress(b, 1),
+                "packager's encoder, level 1": lambda b: _deflate(b, 1)}
+    frames = []
+    for i in range(min(n, len(arrays["rgb"]))):
+        frames.append([np.ascontiguousarray(arrays[k][i]).view(np.uint8).reshape(-1, arrays[k].itemsize).T.tobytes()
+                       for k in ("rgb", "depth", "mask")])
+    raw = sum(len(b) for f in frames for b in f)
+    print(f"## (e) deflate encoders: rgb + depth + mask of {len(frames)} synthetic 640×480 frames, one core\n")
+    print("| encoder | ms per frame | compressed / raw |")
+    print("|---|---:|---:|")
+    for name, enc in encoders.items():
+        t0 = time.perf_counter()
+        out = [enc(b) for f in frames for b in f]
+        ms = (time.perf_counter() - t0) / len(frames) * 1e3
+        assert [zlib.decompress(o) for o in out] == [b for f in frames for b in f]
+        print(f"| {name} | {ms:.1f} | {sum(map(len, out)) / raw:.3f} |")
+    print()
 
 
 # --------------------------------------------------------------------------- (d) real-time factor
 FPS = 30
 
 
-def sample_stereo_session(root, loops=1):
+def sample_stereo_session(root, loops=1, noise=False):
     """session.yaml over the sample session's drilling sequence (both cameras, ground-truth
     T_cam_obj), its 60 frames played ``loops`` times at 30 fps (frame files repeat, times go on).
-    Returns its path."""
+    noise: perturb every T_cam_obj by a tracker-like error (0.03 mm per axis, 0.015° per axis,
+    seeded), as poses measured through a tracker are: no object then keeps its pose from one frame
+    to the next, so the renderer can reuse nothing. Returns its path."""
     from pipelines.io import read_tum, write_frames_csv, write_session_yaml, write_tum
     from pipelines.io.frames import read_frames_csv
     from pipelines.io.tum import poses_at_times
@@ -180,6 +166,13 @@ def sample_stereo_session(root, loops=1):
         for obj in ("drill", "phantom"):
             traj = read_tum(src / "ground_truth" / f"drilling_{cam}_{obj}.tum")
             T = np.tile(poses_at_times(times, traj.times, traj.T, 1e-6), (loops, 1, 1))
+            if noise:
+                from scipy.spatial.transform import Rotation
+                rng = np.random.default_rng(len(cam) * 7 + len(obj))
+                dT = np.tile(np.eye(4), (len(T), 1, 1))
+                dT[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(0.015), (len(T), 3))).as_matrix()
+                dT[:, :3, 3] = rng.normal(0, 3e-5, (len(T), 3))
+                T = T @ dT
             keep = np.isfinite(T).all(axis=(1, 2))
             write_tum(root / f"{cam}_{obj}.tum", new_times[keep], T[keep])
             doc["poses"][cam][obj] = f"{cam}_{obj}.tum"
@@ -214,8 +207,8 @@ def bench_realtime(root, repeat, loops):
           f"default compression {layout.DEFAULT_COMPRESSION}: {layout.COMPRESSIONS[layout.DEFAULT_COMPRESSION]['options']})\n")
     print("| session | run | seconds | labelled frames/s | real-time factor | × baseline |")
     print("|---|---|---:|---:|---:|---:|")
-    for n_loops in sorted({1, loops}):
-        session = read_session(sample_stereo_session(root / f"rt{n_loops}", n_loops))
+    for n_loops, noise in [(n, False) for n in sorted({1, loops})] + [(loops, True)]:
+        session = read_session(sample_stereo_session(root / f"rt{n_loops}{'n' * noise}", n_loops, noise))
         frames = sum(len(c) for c in session.cameras.values())
         runs = {"baseline: render_session + h5py gzip-4 by hand": None, "package workers=1": 1,
                 f"package workers=None ({_worker_count(None, frames)} here)": "default",
@@ -234,7 +227,8 @@ def bench_realtime(root, repeat, loops):
         recorded = frames / (len(next(iter(session.cameras.values()))) / FPS)
         for name, sec in best.items():
             fps = frames / sec
-            print(f"| {frames // 2} frames × 2 cameras ({frames / recorded:.0f} s) | {name} | {sec:.2f} | {fps:.1f} | "
+            poses = "tracker-noisy poses" if noise else "ground-truth poses"
+            print(f"| {frames // 2} frames × 2 cameras ({frames / recorded:.0f} s), {poses} | {name} | {sec:.2f} | {fps:.1f} | "
                   f"{fps / recorded:.2f} | {base / sec:.2f} |")
     print("\nTarget: real-time factor ≥ 1 (≥ 60 labelled frames/s) on 2 cores.\n")
 
@@ -243,21 +237,22 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=2, help="runs per figure, the best is shown")
     ap.add_argument("--loops", type=int, default=5, help="(d): the longer session plays the 2 s sequence N times")
-    ap.add_argument("--only", choices=["packager", "loader", "realtime"], action="append",
+    ap.add_argument("--only", choices=["packager", "deflate", "realtime"], action="append",
                     help="run only these parts (repeatable; default all)")
     args = ap.parse_args(argv)
-    parts = set(args.only or ("packager", "loader", "realtime"))
+    parts = set(args.only or ("packager", "deflate", "realtime"))
     print(f"# training sets: packager and loader (python {platform.python_version()}, h5py {h5py.__version__}, "
           f"HDF5 {h5py.version.hdf5_version}, {os.cpu_count()} CPUs)\n")
     with tempfile.TemporaryDirectory(prefix="ambfpp-bench-dataset-") as tmp:
         root = Path(tmp)
-        if parts & {"packager", "loader"}:
+        if parts & {"packager", "deflate"}:
             t0 = time.perf_counter()
             session, labels, arrays = make_data(root)
             print(f"(data made in {time.perf_counter() - t0:.1f} s)\n")
-            bench_packager(root, session, labels, arrays, args.repeat)
-        if "loader" in parts:
-            bench_loader(root, args.repeat)
+            if "packager" in parts:
+                bench_packager(root, session, labels, arrays, args.repeat)
+            if "deflate" in parts:
+                bench_deflate(arrays)
         if "realtime" in parts:
             bench_realtime(root, args.repeat, args.loops)
 

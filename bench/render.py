@@ -1,29 +1,41 @@
 #!/usr/bin/env python3
-"""Label rendering time per 1920×1080 frame: ours (region of interest, one reused renderer,
-full labels) against a plain full-frame pyrender render of the same scene, in the same run.
+"""Label rendering time per frame: ours (one reused renderer, full labels) against plain pyrender
+renders of the same scene, in the same run, on OSMesa.
 
-Scene: a drill (cylinder + cone) sweeping across a phantom (rounded box), pinhole camera
-1920×1080, OSMesa. The distance is set so that the objects cover about 5 % and 20 % of the
-frame. Prints a Markdown table: coverage, faces, ms/frame (median over the frames; the
-methods take turns in blocks of all frames, so that load from other processes hits them alike) of
+Two scenes, each printed as a Markdown table (ms/frame: the median over the frames; the methods
+take turns in blocks of all frames, order A B … then … B A, so that load from other processes
+hits them alike, while each renders its frames back to back as in a real run):
 
-- baseline: ``OffscreenRenderer(1920, 1080).render(scene, SEG)`` of both objects each frame (meshes
-  uploaded with pyrender's defaults; the same renderer and scene reused, node poses set per
-  frame), mask decoded from the colours and depth read back: mask + depth only, no visible
-  fractions, boxes or keypoints;
-- baseline + cache fix: the same with pyrender's shader-program cache keyed without the OSMesa
-  context pointer (see ``pipelines.render.backends._stable_program_cache``);
-- ours: :meth:`pipelines.render.LabelRenderer.render` (each object rendered alone in the
-  rectangle of its projected convex hull and composited; visible fractions, boxes, keypoints);
-- ours on the raycast backend (open3d, no OpenGL), for reference;
+1. **Synthetic** (``--coverage``, ``--phantom-resolution``): a drill (cylinder + cone) sweeping
+   across a phantom (rounded box), pinhole camera 1920×1080, at the distance where the objects
+   cover about 5 % and 20 % of the frame. Columns: baseline = ``OffscreenRenderer(1920, 1080)
+   .render(scene, SEG)`` of both objects (meshes uploaded with pyrender's defaults; the same
+   renderer and scene reused, node poses set per frame), mask decoded from the colours and depth
+   read back; baseline + cache fix = the same with pyrender's shader-program cache keyed
+   without the OSMesa context pointer (``pipelines.render.backends._stable_program_cache``);
+   ours; ours on the raycast backend (open3d, no OpenGL), for reference.
+2. **Sample session** (``--session``): the drilling sequence of the sample session
+   (datasets/sample_session.md; its cached copy, else generated): its drill and phantom meshes,
+   the left camera model (640×480, plumb_bob distortion) and the ground-truth T_left_drill and
+   T_left_phantom at every ``--session-step``-th frame; and the same scene at 1920×1080 (K
+   scaled per axis about pixel corners, c' = (c + 0.5)·s − 0.5, same distortion). Plain
+   pyrender renders the pinhole image at the camera's size with K (no distortion: less work
+   than the labels need), with the cache fix: depth-only (``RenderFlags.DEPTH_ONLY``), SEG
+   (flat colours, mask + depth) and colour + depth (one directional light).
 
-and the speed-ups baseline / ours.
+Ours is :meth:`pipelines.render.LabelRenderer.render` (backend pyrender, defaults: levels of
+detail within 0.25 px, an object whose pose is bit-identical to the previous frame's reused):
+ids, depth, visible fractions, boxes and keypoints, warped to the distorted image where the
+camera has distortion. The sample-session table also times ours without reuse (every object
+drawn every frame) and ours exact (full meshes, no reuse), and the speed-ups are those of ours
+with the defaults.
 """
 
 import argparse
 import os
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -63,18 +75,24 @@ def poses(n, z):
 
 
 class Baseline:
-    """One full-frame SEG render per frame with a reused OffscreenRenderer and scene."""
+    """One full-frame plain pyrender render per frame with a reused OffscreenRenderer and scene.
 
-    def __init__(self, mesh_list, fix_cache=False):
+    mode: 'seg' (RenderFlags.SEG, flat colours → mask, + depth), 'depth' (DEPTH_ONLY) or 'rgbd'
+    (colour + depth, one directional light); Kb, (Wb, Hb): the pinhole camera; fix_cache: key
+    pyrender's shader cache without the OSMesa context pointer."""
+
+    def __init__(self, mesh_list, mode="seg", fix_cache=False, Kb=K, size=(W, H)):
         import pyrender
         import trimesh
-        self.pr = pyrender
+        self.pr, self.mode = pyrender, mode
         self.scene = pyrender.Scene(bg_color=[0, 0, 0, 0])
         self.nodes = [self.scene.add(pyrender.Mesh.from_trimesh(trimesh.Trimesh(V, F, process=False)))
                       for V, F in mesh_list]
-        cam = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, znear=0.05, zfar=2.0)
+        cam = pyrender.IntrinsicsCamera(Kb[0, 0], Kb[1, 1], Kb[0, 2] + 0.5, Kb[1, 2] + 0.5, znear=0.05, zfar=2.0)
         self.scene.add(cam, pose=np.diag([1.0, -1.0, -1.0, 1.0]))
-        self.r = pyrender.OffscreenRenderer(W, H)
+        if mode == "rgbd":
+            self.scene.add(pyrender.DirectionalLight(intensity=3.0), pose=np.diag([1.0, -1.0, -1.0, 1.0]))
+        self.r = pyrender.OffscreenRenderer(*size)
         if fix_cache:
             from pipelines.render.backends import _stable_program_cache
             self.r._renderer._program_cache = _stable_program_cache(self.r._renderer._program_cache)
@@ -83,8 +101,12 @@ class Baseline:
     def render(self, P):
         for n, T in zip(self.nodes, P):
             self.scene.set_pose(n, T)
-        flags = self.pr.RenderFlags.SEG | self.pr.RenderFlags.SKIP_CULL_FACES
-        color, depth = self.r.render(self.scene, flags, self.seg)
+        F = self.pr.RenderFlags
+        if self.mode == "depth":
+            return None, self.r.render(self.scene, F.DEPTH_ONLY)
+        if self.mode == "rgbd":
+            return self.r.render(self.scene)
+        color, depth = self.r.render(self.scene, F.SEG | F.SKIP_CULL_FACES, self.seg)
         return color[..., 0].astype(np.uint16), depth
 
     def close(self):
@@ -110,20 +132,13 @@ def median_ms(fns, frames, repeat):
     return [1e3 * float(np.median(ts)) for ts in times]
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--coverage", type=float, nargs="+", default=[0.05, 0.20])
-    ap.add_argument("--phantom-resolution", type=int, nargs="+", default=[100, 30],
-                    help="open3d sphere resolution of the phantom (faces ≈ 4·r²)")
-    ap.add_argument("--frames", type=int, default=12)
-    ap.add_argument("--repeat", type=int, default=2)
-    args = ap.parse_args(argv)
+def synthetic_table(args):
+    """The synthetic scene's table (1920×1080 pinhole, ``args.coverage`` × phantom resolutions)."""
     from pipelines.io import CameraModel
     from pipelines.render import LabelRenderer
     from pipelines.render.labels import camera_plan
     plan = camera_plan(CameraModel(K, np.zeros(5), W, H))
-    print(f"# label rendering per {W}×{H} frame (python {platform.python_version()}, {os.cpu_count()} CPUs, "
-          f"pyrender on {os.environ['PYOPENGL_PLATFORM']}, {args.frames} frames × {args.repeat}, median)\n")
+    print(f"## synthetic scene, {W}×{H} pinhole ({args.frames} frames × {args.repeat}, median)\n")
     print("| coverage | faces | baseline (ms) | baseline + cache fix (ms) | ours (ms) | speed-up "
           "| speed-up vs cache fix | ours raycast (ms) |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|")
@@ -151,9 +166,108 @@ def main(argv=None):
         for r in (base, fixed, ours, ray):
             r.close()
     print(f"\nbaseline: one SEG render of both objects at {W}×{H} per frame (mask + depth, nothing else); "
-          "ours: each present object rendered alone in the rectangle of its projected convex hull and "
-          "composited, with visible fractions, boxes and keypoints; the OpenGL buffer was re-allocated at most "
-          f"{resizes} times per run.")
+          "ours: labels with visible fractions, boxes and keypoints; the OpenGL framebuffer was allocated "
+          f"{resizes} time(s) per run.\n")
+
+
+def session_scene(folder=None, step=3):
+    """(meshes [(V m, F)], CameraModel of the left camera, frames [(2, 4, 4) T_left_drill,
+    T_left_phantom], folder) of the sample session's drilling sequence, every ``step``-th frame."""
+    from pipelines.io.camera_yaml import read_camera_yaml
+    from pipelines.io.mesh import load_mesh
+    from pipelines.io.tum import read_tum
+    from pipelines.samples import rig_session
+    need = ["meshes/drill.stl", "meshes/phantom.stl", "ground_truth/left.yaml",
+            "ground_truth/drilling_left_drill.tum", "ground_truth/drilling_left_phantom.tum"]
+    if folder is None:
+        folder = rig_session.cache_root() / "sample_session"
+        if not all((folder / n).is_file() for n in need):
+            folder = rig_session.ensure_sample_session(progress=False)
+    folder = Path(folder)
+    mesh_list = []
+    for name in ("drill", "phantom"):
+        m = load_mesh(folder / "meshes" / f"{name}.stl", "mm")
+        mesh_list.append((np.asarray(m.vertices), np.asarray(m.triangles)))
+    model = read_camera_yaml(folder / "ground_truth" / "left.yaml")
+    drill, phantom = (read_tum(folder / "ground_truth" / f"drilling_left_{n}.tum") for n in ("drill", "phantom"))
+    n = min(len(drill.T), len(phantom.T))
+    frames = [np.stack([drill.T[i], phantom.T[i]]) for i in range(0, n, step)]
+    return mesh_list, model, frames, folder
+
+
+def scaled_model(model, width, height):
+    """The camera ``model`` for a ``width`` × ``height`` image: fx, cx scaled by width / W, fy, cy by
+    height / H about pixel corners (c' = (c + 0.5)·s − 0.5); the same distortion."""
+    from pipelines.io import CameraModel
+    sx, sy = width / model.width, height / model.height
+    Ks = model.K.copy()
+    Ks[0, 0], Ks[0, 2] = model.K[0, 0] * sx, (model.K[0, 2] + 0.5) * sx - 0.5
+    Ks[1, 1], Ks[1, 2] = model.K[1, 1] * sy, (model.K[1, 2] + 0.5) * sy - 0.5
+    return CameraModel(Ks, model.dist.copy(), width, height)
+
+
+def session_table(args):
+    """The sample session's table: ours against plain pyrender depth-only, SEG and colour+depth,
+    at 640×480 and 1920×1080."""
+    from pipelines.render import LabelRenderer
+    from pipelines.render.labels import camera_plan
+    mesh_list, model, frames, folder = session_scene(args.session, args.session_step)
+    faces = sum(len(F) for _, F in mesh_list)
+    print(f"## sample session scene (drilling, left camera, {len(frames)} frames × {args.repeat}, median; "
+          f"{faces} faces; {folder})\n")
+    print("| size | coverage | plain depth-only (ms) | plain SEG (ms) | plain colour+depth (ms) | ours (ms) "
+          "| ours, no reuse (ms) | ours exact, no reuse (ms) | × depth-only | × SEG | × colour+depth |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    kps = [{"tip": [0.0, 0.0, 0.15]}, {}]
+    lod_lines = []
+    for size in args.session_size:
+        m = scaled_model(model, *size)
+        plan = camera_plan(m)
+        variants = [LabelRenderer(mesh_list, [1, 2], ["drill", "phantom"], kps, "pyrender", **kw)
+                    for kw in ({}, {"reuse": False}, {"reuse": False, "lod_tolerance_px": 0})]
+        ours = variants[0]
+        base = [Baseline(mesh_list, mode, True, m.K, size) for mode in ("depth", "seg", "rgbd")]
+        cov = np.mean([np.count_nonzero(ours.render(plan, P).mask) for P in frames]) / (size[0] * size[1])
+        t = median_ms([b.render for b in base] + [(lambda r: lambda P: r.render(plan, P))(r) for r in variants],
+                      frames, args.repeat)
+        t_ours = t[3]
+        print(f"| {size[0]}×{size[1]} | {100 * cov:.1f} % | " + " | ".join(f"{x:.1f}" for x in t) + " | "
+              + " | ".join(f"{x / t_ours:.2f}×" for x in t[:3]) + " |")
+        drawn = sorted({tuple(ours.render(plan, P) and ours.last_levels) for P in frames})
+        lod_lines.append(f"{size[0]}×{size[1]}: Hausdorff distance of each level of detail (drill; phantom): "
+                         + "; ".join(", ".join(f"{h * 1e3:.4f}" for h in e) for e in ours.lod_error)
+                         + f" mm; levels drawn (drill, phantom): {', '.join(map(str, drawn))}")
+        for r in base + variants:
+            r.close()
+    print("\nplain pyrender: pinhole render at the camera's size with K, both objects, pyrender's default mesh "
+          "upload, shader cache fixed; ours: labels of the distorted image (ids, depth, visible fractions, boxes, "
+          "keypoints); × = plain / ours with the defaults (levels of detail within "
+          f"{ours.lod_tolerance_px:g} px, unchanged poses reused: the phantom's pose is the same in every frame).\n")
+    for line in lod_lines:
+        print(f"- {line}")
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--coverage", type=float, nargs="+", default=[0.05, 0.20])
+    ap.add_argument("--phantom-resolution", type=int, nargs="+", default=[100, 30],
+                    help="open3d sphere resolution of the phantom (faces ≈ 4·r²)")
+    ap.add_argument("--frames", type=int, default=12)
+    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--session", type=Path, default=None,
+                    help="sample session folder (default: the cached one, generated if missing)")
+    ap.add_argument("--session-step", type=int, default=3, help="use every n-th drilling frame")
+    ap.add_argument("--session-size", type=lambda s: tuple(int(v) for v in s.split("x")), nargs="+",
+                    default=[(640, 480), (1920, 1080)], help="image sizes WxH of the session scene")
+    ap.add_argument("--skip-synthetic", action="store_true")
+    ap.add_argument("--skip-session", action="store_true")
+    args = ap.parse_args(argv)
+    print(f"# label rendering (python {platform.python_version()}, {os.cpu_count()} CPUs, "
+          f"pyrender on {os.environ['PYOPENGL_PLATFORM']})\n")
+    if not args.skip_synthetic:
+        synthetic_table(args)
+    if not args.skip_session:
+        session_table(args)
 
 
 if __name__ == "__main__":

@@ -284,7 +284,7 @@ def _video_board_poses(args):
 def _render(args):
     from .render import render_to_folder
     summary = render_to_folder(args.session, args.out, backend=args.backend, camera_key=args.camera,
-                               overlays=args.overlays)
+                               overlays=args.overlays, lod_tolerance_px=args.lod_tolerance)
     print("\n".join(summary.lines()))
 
 
@@ -296,7 +296,7 @@ def _package(args):
             if value:
                 raise AmbfppError(f"{flag}: on Dask every task writes one shard of --frames-per-task frames of one "
                                   f"camera in one process; leave {flag} out")
-        res = package_sessions(args.session, args.output, labels=session_labels(args.backend),
+        res = package_sessions(args.session, args.output, labels=session_labels(args.backend, lod_tolerance_px=args.lod_tolerance),
                                scheduler=args.scheduler, n_workers=args.dask_workers,
                                frames_per_task=args.frames_per_task, compression=args.compression,
                                rectify=args.rectify, resume=args.resume, progress=not args.no_progress)
@@ -304,7 +304,7 @@ def _package(args):
         return
     from .dataset.writer import package_session
     res = package_session(args.session[0], args.output, compression=args.compression, shard_frames=args.shard_frames,
-                          resume=args.resume, labels=session_labels(args.backend), progress=not args.no_progress,
+                          resume=args.resume, labels=session_labels(args.backend, lod_tolerance_px=args.lod_tolerance), progress=not args.no_progress,
                           workers=args.workers, rectify=args.rectify)
     print(res.summary())
 
@@ -585,6 +585,9 @@ def build_parser():
                     help="pyrender on OSMesa (default) or open3d raycasting (no GL)")
     rn.add_argument("--camera", help="camera key (default: all)")
     rn.add_argument("--overlays", type=_int_in(0, 10 ** 6), default=0, help="write N overlay PNGs (mask contours on the frame)")
+    rn.add_argument("--lod-tolerance", type=_bounded(0.0, 100.0, low_open=False), default=0.25, metavar="PX",
+                    help="levels of detail of the pyrender backend: coarser meshes where their distance to the full "
+                         "mesh projects to at most PX pixels (default 0.25; 0: full meshes)")
     rn.set_defaults(func=_render)
 
     pk = sub.add_parser("package", help="render labels for a session and write one HDF5 training set")
@@ -598,6 +601,9 @@ def build_parser():
     pk.add_argument("--shard-frames", type=_int_in(1, 10 ** 9), help="write shards of N frames plus a virtual-dataset master")
     pk.add_argument("--resume", action="store_true", help="continue an interrupted run")
     pk.add_argument("--backend", choices=["pyrender", "raycast"], default="pyrender", help="label renderer")
+    pk.add_argument("--lod-tolerance", type=_bounded(0.0, 100.0, low_open=False), default=0.25, metavar="PX",
+                    help="levels of detail of the pyrender backend: coarser meshes where their distance to the full "
+                         "mesh projects to at most PX pixels (default 0.25; 0: full meshes)")
     pk.add_argument("--workers", type=_int_in(1, 4096), metavar="N",
                     help="label worker processes (default: the cores but one, at most one per 100 frames; "
                          "1: everything in one process)")

@@ -196,7 +196,8 @@ def test_sphere_centroid_is_the_conic_centre(backend):
     targets = [(347.3, 219.6, 0.12), (351.8, 216.1, 0.25), (520.4, 90.7, 0.16), (60.2, 420.9, 0.12),
                (600.6, 440.3, 0.29), (150.5, 300.25, 0.2)]
     err_conic, err_pixels, naive = [], [], []
-    with LabelRenderer([(sphere.vertices, sphere.faces)], [1], ["ball"], backend=backend) as r:
+    # the full mesh (no level of detail): this measures the renderer's own accuracy
+    with LabelRenderer([(sphere.vertices, sphere.faces)], [1], ["ball"], backend=backend, lod_tolerance_px=0) as r:
         for u, v, z in targets:
             C = np.array([(u - K_PIN[0, 2]) / K_PIN[0, 0] * z, (v - K_PIN[1, 2]) / K_PIN[1, 1] * z, z])
             lab = single(r, plan, 0, g.make_transform(np.eye(3), C))
@@ -285,16 +286,15 @@ def test_roi_render_equals_full_frame(drill_phantom, backend):
 
 
 def test_pyrender_backend_keeps_one_program_and_one_buffer(drill_phantom):
-    """pyrender on OSMesa keys its shader cache by a ctypes pointer that is new on every call,
-    so it would compile and keep one more program per render; crops of changing sizes are
-    drawn into one buffer that only grows."""
+    """One shader program is compiled per backend (pyrender's own cache, keyed on OSMesa by a
+    ctypes pointer that is new on every call, would compile one per render; ours bypasses it),
+    and rectangles of changing sizes are drawn into one framebuffer that only grows."""
     from session_support import poses
     T_ph, T_dr = poses(8)
     with LabelRenderer(drill_phantom, [1, 2], ["drill", "phantom"], backend="pyrender") as r:
         for i in range(8):
             r.render(pinhole_plan(), np.stack([T_dr[i], T_ph[i]]))
-        cache = r.backend._renderer._renderer._program_cache
-        assert len(cache._program_cache) == 1 and r.backend.n_resizes <= 2
+        assert r.one_pass and r.backend.n_programs == 1 and r.backend.n_resizes <= 2
 
 
 def test_back_face_culling_leaves_depth_unchanged():

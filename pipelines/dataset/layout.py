@@ -86,11 +86,12 @@ the default, readable by any HDF5 reader: h5py and numpy are all a trainer needs
 (h5py's, with shuffle; only h5py reads it), ``blosc-lz4``
 (blosc's own shuffle) and ``zstd`` (level 3, with shuffle) through ``hdf5plugin``
 (readers need ``import hdf5plugin``; :mod:`pipelines.dataset.loader` does it when the file
-says so), ``none``. Why gzip level 1 is the default: on the sample session's 640×480
-frames it compresses rgb + depth + mask in 20–22 ms a frame on one core against 36 ms at level 4,
-for files 5 % larger (0.71 against 0.67 MB a frame), and lzf is no faster there (18–25 ms) with
-files 25 % larger; the default must stay readable without hdf5plugin, which rules out blosc and
-zstd. The packager compresses gzip chunks in threads and stores them with
+says so), ``none``. Why gzip level 1 is the default: the default must stay readable without
+hdf5plugin, which rules out blosc and zstd, and lzf is h5py's alone; deflate at level 1 is
+written by ISA-L's encoder (python-isal, a dependency of the writing side; zlib's when it is
+missing), about 10× faster than zlib's level 1 at the same size on 640×480 frames
+(``bench/dataset.py`` part (e)), and it is still a standard zlib stream that every HDF5 reader
+inflates. The packager compresses gzip chunks in threads and stores them with
 ``write_direct_chunk``; they read back as HDF5's own gzip chunks do.
 """
 

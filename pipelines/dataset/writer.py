@@ -46,7 +46,7 @@ How a file is written, so that an interrupted run never looks finished and can b
   images decoded by two more). Either way they run a few frames ahead of the writer;
 * image chunks are compressed in a thread pool and stored with ``write_direct_chunk``
   (:class:`_ChunkCodec`: HDF5's own shuffle + deflate + Fletcher-32 pipeline of the dataset,
-  applied with numpy and zlib, which release the GIL), up to IN_FLIGHT_FRAMES frames at a time and
+  applied with numpy and ISA-L's or zlib's deflate, which release the GIL), up to IN_FLIGHT_FRAMES frames at a time and
   rows in any order; a checkpoint waits for every queued chunk first, so ``frames_done`` only
   counts rows whose chunks are on disk. The chunks read back through HDF5 exactly as HDF5's own
   writes do (tested), checksums included, so ``--resume``'s verification applies unchanged;
@@ -406,9 +406,11 @@ def read_rgb(path, width, height):
         raise DatasetError(f"{path}: expected an 8-bit image, got {img.dtype}")
     if img.shape[:2] != (height, width):
         raise DatasetError(f"{path}: image is {img.shape[1]}×{img.shape[0]}, the camera model says {width}×{height}")
-    if img.ndim == 2:
-        return np.repeat(img[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(img[:, :, 2::-1])
+    if img.ndim == 2 or img.shape[2] == 1:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)      # 0.1 ms; a reversed-channel numpy copy takes 1–2 ms
 
 
 def _sub_session(session, key, first, end, step=1):
@@ -889,11 +891,29 @@ def _labels_function(labels):
 
 
 # --------------------------------------------------------------------------- image chunks
+def _deflate_function():
+    """The deflate encoder of the chunk threads: ``(bytes, level) -> zlib stream``. ISA-L's
+    (python-isal, levels 0–3) when it is installed, for gzip levels ≤ 3: on 640×480 frames it
+    compresses rgb + depth + mask in about 4.5 ms of one core where zlib level 1 takes 21 ms, for
+    an rgb chunk about 10 % larger (and a smaller mask chunk). Either writes a standard zlib stream,
+    so every HDF5 reader inflates it through the ordinary deflate filter; zlib (the level as HDF5
+    would use it) otherwise."""
+    try:
+        from isal import isal_zlib
+    except ImportError:
+        return zlib.compress
+    return lambda data, level: (isal_zlib.compress(data, level) if level <= isal_zlib.ISAL_BEST_COMPRESSION
+                                else zlib.compress(data, level))
+
+
+_deflate = _deflate_function()
+
+
 class _ChunkCodec:
     """HDF5's filter pipeline of a dataset, applied here so that chunks can be compressed in
     threads (zlib releases the GIL; HDF5 inside h5py runs under one lock) and stored with
     ``write_direct_chunk``: byte shuffle (filter 2, element size cd_values[0]), deflate (filter 1,
-    level cd_values[0]: zlib's compress2, as HDF5 calls it) and Fletcher-32 (filter 3:
+    level cd_values[0]: :func:`_deflate_function`, a standard zlib stream) and Fletcher-32 (filter 3:
     :func:`fletcher32` of the filtered bytes, appended little endian), in the dataset's order.
     The chunk then reads back through HDF5 as if HDF5 had written it. ``of(ds)`` is None for a
     pipeline with another filter (lzf, blosc, zstd): HDF5 writes those chunks itself."""
@@ -918,7 +938,7 @@ class _ChunkCodec:
             if fid == h5py.h5z.FILTER_SHUFFLE and cd and cd[0] > 1 and buf.size % cd[0] == 0:
                 buf = np.ascontiguousarray(buf.reshape(-1, cd[0]).T).reshape(-1)
             elif fid == h5py.h5z.FILTER_DEFLATE:
-                buf = np.frombuffer(zlib.compress(buf, cd[0] if cd else 6), np.uint8)
+                buf = np.frombuffer(_deflate(buf, cd[0] if cd else 6), np.uint8)
             elif fid == h5py.h5z.FILTER_FLETCHER32:
                 tail = np.frombuffer(fletcher32(buf).to_bytes(4, "little"), np.uint8)
                 buf = np.concatenate([buf, tail])

@@ -248,6 +248,122 @@ def register_rigid_horn(src, dst, weights=None):
     return _result(R, cb - R @ ca, a, b, w, ca, cb, "horn", "rigid", cond)
 
 
+#: the rotation a method returns must be resolved by its own decomposition to this many radians:
+#: the orthonormal-matrix method works on MᵀM, whose condition number is the square of M's (the
+#: fourth power of the point set's), and the dual-quaternion one on uncentred moments, whose
+#: rounding grows with the distance of the points from the origin; each raises rather than
+#: returning a rotation that rounding alone may have moved by more than this
+ROUNDING_TOL_RAD = 1e-8
+#: the orthonormal-matrix method uses R = M (MᵀM)^(-1/2) while λ₃/λ₁ of MᵀM is above this (there
+#: 1/√λ₃ is resolved to about ε·λ₁/λ₃ ≤ 2e-12), the rank-2 form below it
+ORTHONORMAL_FULL_RANK = 1e-4
+
+
+def _refuse_unresolved(error_rad, method, what):
+    """Raise when the estimated rounding error of a method's rotation exceeds ROUNDING_TOL_RAD."""
+    if not error_rad <= ROUNDING_TOL_RAD:                                 # NaN fails too
+        amount = f"~{error_rad:.1e} rad" if error_rad < 1 else "any angle"
+        raise RegistrationError(f"{method}: {what}, so rounding alone may move the rotation by {amount} "
+                                f"(more than {ROUNDING_TOL_RAD:.0e} rad); the SVD method ('rigid') resolves this set")
+
+
+def _cross(u, v):
+    """u × v of two 3-vectors (np.cross costs ~20 µs a call, a third of a small fit)."""
+    return np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+
+
+def register_rigid_orthonormal(src, dst, weights=None):
+    """Least-squares rigid transform by orthonormal matrices (Horn, Hilden and Negahdaripour).
+
+    M = Σ wᵢ (bᵢ − b̄)(aᵢ − ā)ᵀ; MᵀM = Σ λₖ vₖvₖᵀ (λ₁ ≥ λ₂ ≥ λ₃, eigenvectors of the symmetric
+    3×3); S = (MᵀM)^(1/2). Rank 3 and det M > 0: R = M S⁻¹ = M Σ vₖvₖᵀ / √λₖ, the orthonormal
+    factor of M (its polar decomposition). det M < 0 (a mirror fits better, noisy or mirrored
+    data): the nearest rotation flips the weakest direction, R = M (S⁻¹ − 2 v₃v₃ᵀ / √λ₃).
+    Rank 2 (coplanar points, or λ₃/λ₁ < ORTHONORMAL_FULL_RANK where 1/√λ₃ would amplify
+    rounding): R = M S⁺ ± X/√|tr X|, S⁺ = Σₖ₌₁,₂ vₖvₖᵀ / √λₖ, the paper's correction term for
+    the direction M does not see, sign chosen for det R = +1. With X = [(MS⁺)(MS⁺)ᵀ − I] v₃v₃ᵀ
+    = −(u₃·v₃) u₃v₃ᵀ that term is ±u₃v₃ᵀ; it is formed here as u₃v₃ᵀ with u₃ = u₁ × u₂,
+    uₖ = M vₖ / √λₖ, and v₃ = v₁ × v₂ (right-handed, so det R = +1 by construction), which
+    avoids dividing by u₃·v₃ (zero when the rotation turns the plane's normal by 90°).
+    t = b̄ − R ā.
+    Needs ≥ 3 non-collinear points; raises when MᵀM's condition number λ₁/λ₂ (the square of
+    M's) leaves the rotation unresolved (see ROUNDING_TOL_RAD): elongated sets that the SVD
+    method still registers.
+    Reference: Horn, Hilden and Negahdaripour, "Closed-form solution of absolute orientation
+    using orthonormal matrices", JOSA A 5(7), 1988; compared in Lorusso, Eggert and Fisher,
+    "A comparison of four algorithms for estimating 3-D rigid transformations", BMVC 1995.
+    """
+    method = "orthonormal"
+    a, b, w, ca, cb = _prepare(src, dst, weights, 3, method)
+    ac, bc, cond = _centred_pair(a, b, w, ca, cb, method)
+    M = _cross_covariance(ac, bc, w).T
+    lam, V = np.linalg.eigh(M.T @ M)
+    lam, V = np.clip(lam[::-1], 0.0, None), V[:, ::-1]
+    cond_mtm = lam[0] / lam[1] if lam[1] > 0 else np.inf
+    _refuse_unresolved(np.finfo(float).eps * cond_mtm, method, f"MᵀM has condition number λ₁/λ₂ = {cond_mtm:.3g}")
+    if lam[2] > ORTHONORMAL_FULL_RANK * lam[0]:
+        sign = 1.0 if np.linalg.det(M) > 0 else -1.0
+        R = M @ (V * (np.array([1.0, 1.0, sign]) / np.sqrt(lam))) @ V.T
+    else:
+        U = M @ V[:, :2] / np.sqrt(lam[:2])
+        R = U @ V[:, :2].T + np.outer(_cross(U[:, 0], U[:, 1]), _cross(V[:, 0], V[:, 1]))
+    return _result(R, cb - R @ ca, a, b, w, ca, cb, method, "rigid", cond)
+
+
+def _quat_matrices(v):
+    """Walker's Q(v) and W(v) for v = (x, y, z, w): Q(v) q = v * q and W(v) q = q * v."""
+    x, y, z, s = v
+    Q = np.array([[s, -z, y, x], [z, s, -x, y], [-y, x, s, z], [-x, -y, -z, s]])
+    W = np.array([[s, z, -y, x], [-z, s, x, y], [y, -x, s, z], [-x, -y, -z, s]])
+    return Q, W
+
+
+#: Q(eⱼ)ᵀ W(eₖ) for the pure unit quaternions e₁, e₂, e₃: Σ wᵢ Q(b̂ᵢ)ᵀ W(âᵢ) is bilinear in
+#: (bᵢ, aᵢ), so it is Σⱼₖ (Σ wᵢ bᵢⱼ aᵢₖ) Q(eⱼ)ᵀ W(eₖ), formed from one 3×3 moment at any N
+_QW_BASIS = np.array([[_quat_matrices(np.r_[ej, 0.0])[0].T @ _quat_matrices(np.r_[ek, 0.0])[1]
+                       for ek in np.eye(3)] for ej in np.eye(3)]).reshape(9, 16)
+
+
+def register_rigid_dual_quaternion(src, dst, weights=None):
+    """Least-squares rigid transform by dual quaternions (Walker, Shao and Volz).
+
+    The transform is the unit dual quaternion q̂ = r + εs: r the rotation's unit quaternion,
+    s = ½ t̂ ∗ r, with rᵀr = 1 and sᵀr = 0. Points are the pure quaternions âᵢ = (aᵢ/2, 0),
+    b̂ᵢ = (bᵢ/2, 0), uncentred. The error Σ wᵢ ‖bᵢ − R aᵢ − t‖² / 4 = rᵀC₁r + sᵀC₂s + sᵀC₃r + const
+    with C₁ = −2 Σ wᵢ Q(b̂ᵢ)ᵀW(âᵢ), C₂ = (Σ wᵢ) I, C₃ = 2 Σ wᵢ (W(âᵢ) − Q(b̂ᵢ)) (Q, W: the
+    left and right quaternion-product matrices). Eliminating s leaves the 4×4 eigenproblem
+    A = ½ [C₃ᵀ(C₂ + C₂ᵀ)⁻¹C₃ − C₁ − C₁ᵀ]: r is the eigenvector of A's largest eigenvalue, then
+    the dual part s = −(C₂ + C₂ᵀ)⁻¹C₃ r and the translation t̂ = 2 W(r)ᵀ s (vector part).
+    Rotation and translation come from one eigenproblem, with no centring: rounding grows with
+    the points' distance from the origin against their spread, and the method raises when the
+    eigengap of A no longer resolves the rotation (see ROUNDING_TOL_RAD). Needs ≥ 3
+    non-collinear points (coplanar sets are fine).
+    Reference: Walker, Shao and Volz, "Estimating 3-D location parameters using dual number
+    quaternions", CVGIP: Image Understanding 54(3), 1991; compared in Lorusso, Eggert and
+    Fisher, BMVC 1995.
+    """
+    method = "dual-quaternion"
+    a, b, w, ca, cb = _prepare(src, dst, weights, 3, method)
+    _, _, cond = _centred_pair(a, b, w, ca, cb, method)
+    W_sum = w.sum()
+    C1 = -0.5 * (((b * w[:, None]).T @ a).ravel() @ _QW_BASIS).reshape(4, 4)
+    Qb, _ = _quat_matrices(np.append(w @ b, 0.0))
+    _, Wa = _quat_matrices(np.append(w @ a, 0.0))
+    C3 = Wa - Qb                                                    # 2 Σ wᵢ (W(âᵢ) − Q(b̂ᵢ)), âᵢ = (aᵢ/2, 0)
+    C3tC3 = C3.T @ C3 / (4.0 * W_sum)
+    mu, vecs = np.linalg.eigh(C3tC3 - 0.5 * (C1 + C1.T))
+    size = np.linalg.norm(C1) + np.linalg.norm(C3tC3)
+    gap = mu[-1] - mu[-2]
+    _refuse_unresolved(np.finfo(float).eps * size / gap if gap > 0 else np.inf, method,
+                       f"A's eigengap is {gap / size if size > 0 else 0:.3g} of the moments it is formed from")
+    r = vecs[:, -1]
+    s = -C3 @ r / (2.0 * W_sum)
+    Qr, Wr = _quat_matrices(r)
+    R = (Wr.T @ Qr)[:3, :3]                                         # r ∗ p̂ ∗ r̄ = W(r)ᵀ Q(r) p̂
+    t = 2.0 * (Wr.T @ s)[:3]
+    return _result(R, t, a, b, w, ca, cb, method, "rigid", cond)
+
+
 def register_similarity(src, dst, weights=None):
     """Least-squares similarity transform (rotation, translation, isotropic scale), Umeyama.
 
@@ -273,12 +389,15 @@ METHODS = {
     "affine": (register_affine, 12),
     "rigid": (register_rigid, 6),
     "horn": (register_rigid_horn, 6),
+    "orthonormal": (register_rigid_orthonormal, 6),
+    "dual-quaternion": (register_rigid_dual_quaternion, 6),
     "similarity": (register_similarity, 7),
 }
 
 
 def register_points(src, dst, method="rigid", weights=None):
-    """Register with the named method ('affine', 'rigid', 'horn', 'similarity')."""
+    """Register with the named method: one of :data:`METHODS` ('affine', 'rigid' (SVD), 'horn' (unit
+    quaternions), 'orthonormal', 'dual-quaternion', 'similarity')."""
     if method not in METHODS:
         raise RegistrationError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     return METHODS[method][0](src, dst, weights)

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RenderError
+from .labels import LOD_TOLERANCE_PX
 
 LABELS_FORMAT = "ambfpp-labels-1"
 #: frames whose files may be waiting in the writer threads at once
@@ -115,13 +116,15 @@ class RenderSummary:
         return out
 
 
-def render_to_folder(session, out_dir, backend="pyrender", camera_key=None, overlays=0, roi=True, progress=True):
+def render_to_folder(session, out_dir, backend="pyrender", camera_key=None, overlays=0, roi=True, progress=True,
+                     lod_tolerance_px=LOD_TOLERANCE_PX):
     """Render a session's labels and write them under ``out_dir`` (layout in the module docstring).
 
     session: Session or path of session.yaml (or its folder); backend: 'pyrender' | 'raycast';
     camera_key: one camera or None for all; overlays: N > 0 also writes an overlay PNG of every
     N-th frame (frames 0, N, 2N, …; their images are read ahead in a thread); roi: see
-    :func:`pipelines.render.render_session`. Mask, depth and overlay files are encoded and
+    :func:`pipelines.render.render_session`; lod_tolerance_px: levels of detail (0: full
+    meshes; see :class:`pipelines.render.LabelRenderer`). Mask, depth and overlay files are encoded and
     written in two threads while the next frames render. The frame images and meshes are checked
     first (:func:`pipelines.render.check_inputs`: the same check as ``ambfpp package``), so a bad
     input raises before anything is written. Returns :class:`RenderSummary`.
@@ -153,7 +156,8 @@ def render_to_folder(session, out_dir, backend="pyrender", camera_key=None, over
 
     with ThreadPoolExecutor(max_workers=2) as pool, ThreadPoolExecutor(max_workers=1) as reader:
         reads = {}                               # frame images read ahead, in their own thread
-        for key, i, labels in render_session(session, camera_key, backend, roi, progress, meshes=meshes):
+        for key, i, labels in render_session(session, camera_key, backend, roi, progress, meshes=meshes,
+                                                   lod_tolerance_px=lod_tolerance_px):
             cam = session.cameras[key]
             if key not in cams:
                 cams[key] = CameraSummary(key)

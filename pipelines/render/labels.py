@@ -1,16 +1,37 @@
 """Per-frame labels of a session (fields in :mod:`pipelines.render`): camera plans (how a
 CameraModel's image is rendered), the region-of-interest renderer and the session iterator.
 
-Per frame, each present object is rendered alone (depth only) inside the pixel rectangle of
-its projected convex hull (plus ROI_MARGIN_PX) and composited, nearest wins, into a pinhole
-canvas; the canvas is then warped to the labelled image (distorted cameras) or copied. The
-object rendered alone is what BOP's visib_fract divides by (Hodaň et al., "BOP: Benchmark for
-6D Object Pose Estimation", ECCV 2018): px_all adds to the visible pixels those of the object
-alone that the final mask gives to another object, looked at only where a nearer object's
-rectangle overlaps (elsewhere nothing can hide it). Rendering a rectangle or the whole image
+Per frame, each present object's pixel rectangle is that of its projected convex hull (plus
+ROI_MARGIN_PX). With the pyrender backend (``passes='auto'``) overlapping rectangles form
+groups and each group is drawn in one OpenGL pass (ids + depth, nearest wins by the depth
+test) into a pinhole canvas; with ``passes='per-object'`` (and always with the raycast backend)
+each object is rendered alone inside its rectangle and composited, nearest wins, on the CPU.
+The canvas is then warped to the labelled image (distorted cameras; only the output pixels that
+read from the drawn rectangles) or is the labelled image itself. The object rendered alone is
+what BOP's visib_fract divides by (Hodaň et al., "BOP: Benchmark for 6D Object Pose
+Estimation", ECCV 2018): px_all adds to the visible pixels those of the object alone that the
+final mask gives to another object, looked at only where a nearer object's rectangle overlaps
+(elsewhere nothing can hide it); the one-pass path gets them from per-object stencil bits and
+redraws an object only where a rectangle of an object drawn before it overlaps its own. Both
+paths give the same labels (tested). Rendering a rectangle or the whole image
 gives the same pixels (tested), so ``roi=False`` only costs time.
+
+Levels of detail (pyrender backend, ``lod_tolerance_px`` > 0): at load, each mesh of at least
+LOD_MIN_FACES triangles gets coarser versions (quadric edge-collapse decimation to 1/2, 1/4, …
+of its triangles; Garland & Heckbert, "Surface Simplification Using Quadric Error Metrics",
+SIGGRAPH 1997), each with its measured two-sided Hausdorff distance h to the full mesh (m). Per
+frame an object is drawn with its coarsest level whose h, seen at the nearest depth z_min of the
+object's convex hull, spans at most the tolerance: h · max(fx, fy) / z_min ≤ lod_tolerance_px.
+Silhouettes then move by at most that (plus the error of measuring h on sampled points), so
+masks differ from the full meshes' only on pixels whose centres lie that close to a boundary, and
+depth by at most h along the surface normal (more along a grazing ray). 0 draws the full meshes.
+
+Reuse (``reuse=True``): when an object is drawn as in the previous frame (bit-identical pose,
+same level, rectangle and camera), the frame is rendered object by object and that object's last
+render alone (already warped to the labelled image) is used again; see :class:`LabelRenderer`.
 """
 
+import hashlib
 import math
 import os
 import sys
@@ -29,6 +50,16 @@ KEYPOINT_DEPTH_TOLERANCE_M = 2e-3
 WARP_BLOCK_PX = 16
 #: an undistorted pixel whose re-distortion misses its pixel by more than this is left unlabelled
 UNDISTORT_TOLERANCE_PX = 1e-3
+#: how LabelRenderer draws a frame: one pass per group of overlapping objects, or each object alone
+PASSES = ("auto", "per-object")
+#: default bound (px) on how far a level of detail may move a silhouette (see the module docstring)
+LOD_TOLERANCE_PX = 0.25
+#: meshes with fewer triangles get no levels of detail (they cost little to rasterise)
+LOD_MIN_FACES = 1000
+#: at most this many levels of detail per mesh (1/2, 1/4, … of the triangles)
+LOD_MAX_LEVELS = 5
+#: points sampled uniformly on each surface to measure the Hausdorff distance (plus all vertices)
+LOD_SAMPLES = 30000
 
 
 @dataclass
@@ -67,8 +98,9 @@ class CameraPlan:
     width, height: the labelled image; K (3, 3), dist (n,): its intrinsics and distortion (for
     cv2.projectPoints); R (3, 3): rotation applied to every pose (rectification, else identity);
     cam (fx, fy, cx, cy) and size (Wv, Hv): the undistorted pinhole image that is rendered;
-    map_x, map_y (H, W) float32: for each labelled pixel the integer pinhole pixel it takes its
-    label from (−1: none), or None when the pinhole image is the labelled image; block_lo,
+    map_xy (H, W, 2) int16: for each labelled pixel the pinhole pixel (x, y) it takes its label
+    from (−1, −1: none; cv2.remap's CV_16SC2 map), or None when the pinhole image is the
+    labelled image; block_lo,
     block_hi (Bh, Bw, 2): per WARP_BLOCK_PX block of labelled pixels the range of pinhole
     pixels (x, y) they read.
     """
@@ -80,14 +112,14 @@ class CameraPlan:
     R: np.ndarray
     cam: tuple
     size: tuple
-    map_x: np.ndarray = None
-    map_y: np.ndarray = None
+    map_xy: np.ndarray = None
     block_lo: np.ndarray = None
     block_hi: np.ndarray = None
+    regions: dict = field(default_factory=dict, repr=False, compare=False)   # _output_region's cache
 
     @property
     def warped(self):
-        return self.map_x is not None
+        return self.map_xy is not None
 
 
 def camera_plan(model, rectified=False):
@@ -125,21 +157,21 @@ def camera_plan(model, rectified=False):
     if Wv * Hv > 16 * W * H:
         raise RenderError(f"camera {model.name}: the undistorted image would be {Wv}×{Hv} px for a "
                           f"{W}×{H} image; distortion {dist.tolist()} is too strong for a pinhole render")
-    map_x = np.where(ok, np.rint(px - ox), -1).astype(np.float32).reshape(H, W)
-    map_y = np.where(ok, np.rint(py - oy), -1).astype(np.float32).reshape(H, W)
-    lo, hi = _block_ranges(map_x, map_y, ok.reshape(H, W))
-    return CameraPlan(W, H, K.copy(), dist.copy(), np.eye(3), (fx, fy, cx - ox, cy - oy), (Wv, Hv),
-                      map_x, map_y, lo, hi)
+    if max(Wv, Hv) > 32767:
+        raise RenderError(f"camera {model.name}: the undistorted image would be {Wv}×{Hv} px (at most 32767 per side)")
+    map_xy = np.where(ok[:, None], np.rint(np.column_stack([px - ox, py - oy])), -1).astype(np.int16).reshape(H, W, 2)
+    lo, hi = _block_ranges(map_xy, ok.reshape(H, W))
+    return CameraPlan(W, H, K.copy(), dist.copy(), np.eye(3), (fx, fy, cx - ox, cy - oy), (Wv, Hv), map_xy, lo, hi)
 
 
-def _block_ranges(map_x, map_y, ok):
+def _block_ranges(map_xy, ok):
     """Per WARP_BLOCK_PX block of output pixels, min and max of the (valid) source coordinates."""
-    H, W = map_x.shape
+    H, W = ok.shape
     b = WARP_BLOCK_PX
     Bh, Bw = -(-H // b), -(-W // b)
     lo = np.full((Bh * b, Bw * b, 2), np.inf, np.float32)
     hi = np.full((Bh * b, Bw * b, 2), -np.inf, np.float32)
-    both = np.stack([map_x, map_y], axis=-1)
+    both = map_xy.astype(np.float32)
     lo[:H, :W] = np.where(ok[..., None], both, np.inf)
     hi[:H, :W] = np.where(ok[..., None], both, -np.inf)
     lo = lo.reshape(Bh, b, Bw, b, 2).min(axis=(1, 3))
@@ -151,24 +183,34 @@ def _output_region(plan, rect):
     """Output pixel rectangle (x0, y0, x1, y1) whose pixels may read from pinhole ``rect``, or None."""
     if not plan.warped:
         return rect
+    rect = tuple(int(v) for v in rect)
+    if rect in plan.regions:
+        return plan.regions[rect]
     x0, y0, x1, y1 = rect
     lo, hi = plan.block_lo, plan.block_hi
     hit = (hi[..., 0] >= x0) & (lo[..., 0] < x1) & (hi[..., 1] >= y0) & (lo[..., 1] < y1)
     rows, cols = np.flatnonzero(hit.any(axis=1)), np.flatnonzero(hit.any(axis=0))
-    if rows.size == 0:
-        return None
     b = WARP_BLOCK_PX
-    return (int(cols[0]) * b, int(rows[0]) * b,
-            min(int(cols[-1] + 1) * b, plan.width), min(int(rows[-1] + 1) * b, plan.height))
+    out = None if rows.size == 0 else (int(cols[0]) * b, int(rows[0]) * b, min(int(cols[-1] + 1) * b, plan.width),
+                                       min(int(rows[-1] + 1) * b, plan.height))
+    if len(plan.regions) >= 1024:
+        plan.regions.clear()
+    plan.regions[rect] = out
+    return out
 
 
-def warp_to_image(plan, rect, *images):
+def warp_to_image(plan, rect, *images, dst=None, origin=None):
     """Resample pinhole renders of ``rect`` (x0, y0, x1, y1) into the labelled image.
 
-    images: (h, w) arrays over ``rect``. Returns (output rectangle or None, list of arrays over
-    it): unchanged when the plan has no warp; otherwise ``cv2.remap`` with INTER_NEAREST on the
-    plan's integer maps (so every output value is one rendered value, never a blend), 0 where a
-    pixel reads from outside ``rect``.
+    images: (h, w) arrays whose pixel (0, 0) is pinhole pixel ``origin`` (x, y; default the
+    corner of ``rect``: arrays over ``rect``; (0, 0) with whole pinhole images). Returns (output
+    rectangle or None, list of arrays over it): unchanged when the plan has no warp; otherwise
+    ``cv2.remap`` with INTER_NEAREST on the plan's integer map (so every output value is one
+    rendered value, never a blend), 0 where a pixel reads from outside the images (or from no
+    pinhole pixel: map −1). Only the output pixels that can read from ``rect``
+    (:func:`_output_region`, WARP_BLOCK_PX blocks) are computed. dst: optional labelled-image
+    arrays, one per image, whose output rectangle receives the result in place (then returned
+    as views).
     """
     if not plan.warped:
         return rect, list(images)
@@ -177,22 +219,24 @@ def warp_to_image(plan, rect, *images):
     if out is None:
         return None, []
     ox0, oy0, ox1, oy1 = out
-    mx = plan.map_x[oy0:oy1, ox0:ox1] - np.float32(rect[0])
-    my = plan.map_y[oy0:oy1, ox0:ox1] - np.float32(rect[1])
-    bad = plan.map_x[oy0:oy1, ox0:ox1] < 0
-    mx[bad] = -1e6
-    res = [cv2.remap(im, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-           for im in images]
+    origin = rect[:2] if origin is None else origin
+    m = plan.map_xy[oy0:oy1, ox0:ox1]
+    if origin[0] or origin[1]:
+        m = cv2.subtract(m, (float(origin[0]), float(origin[1]), 0.0, 0.0))   # −1 stays outside
+    targets = [None] * len(images) if dst is None else [d[oy0:oy1, ox0:ox1] for d in dst]
+    res = [cv2.remap(im, m, None, cv2.INTER_NEAREST, dst=t, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+           for im, t in zip(images, targets)]
     return out, res
 
 
 def _bbox(mask, origin):
-    """(x, y, w, h) of the True pixels of ``mask`` placed at ``origin`` (x0, y0), or −1s."""
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
+    """(x, y, w, h) of the nonzero pixels of ``mask`` (bool or uint8, 2-D) placed at ``origin``
+    (x0, y0), or −1s."""
+    import cv2
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8) if mask.dtype == bool else mask)
+    if w == 0:
         return (-1, -1, -1, -1)
-    return (int(cols[0] + origin[0]), int(rows[0] + origin[1]),
-            int(cols[-1] - cols[0] + 1), int(rows[-1] - rows[0] + 1))
+    return (int(x + origin[0]), int(y + origin[1]), int(w), int(h))
 
 
 def _box_union(a, b):
@@ -233,6 +277,118 @@ def _bounding(rects):
     return (min(r[0] for r in rects), min(r[1] for r in rects), max(r[2] for r in rects), max(r[3] for r in rects))
 
 
+def _disjoint_groups(rects):
+    """[(bounding rectangle, [object indices])] of the non-None ``rects``: rectangles that overlap
+    share a group, and groups whose bounding rectangles overlap are merged, until no two
+    bounding rectangles overlap."""
+    groups = [(r, [k]) for k, r in enumerate(rects) if r is not None]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(groups)):
+            for j in range(i + 1, len(groups)):
+                if _overlaps(groups[i][0], groups[j][0]):
+                    groups[i] = (_bounding([groups[i][0], groups[j][0]]), groups[i][1] + groups[j][1])
+                    del groups[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return groups
+
+
+_LEVELS_CACHE = {}
+
+
+def mesh_levels(V, F, max_levels=LOD_MAX_LEVELS, min_faces=LOD_MIN_FACES, samples=LOD_SAMPLES):
+    """Levels of detail of one mesh, with their measured error.
+
+    V (n, 3) float metres, F (m, 3) int: the mesh. Returns [(V_l (n_l, 3), F_l (m_l, 3),
+    h_l metres)] for l = 1, 2, …: quadric edge-collapse decimation (open3d
+    ``simplify_quadric_decimation``; Garland & Heckbert, SIGGRAPH 1997) of the full mesh to
+    m / 2^l triangles, for as long as that keeps at least min_faces / 2 triangles (none when m <
+    min_faces), at most ``max_levels``; a mesh that is closed (watertight with consistent winding,
+    as the pyrender backend culls back faces of) keeps only closed levels, stopping at the first
+    one that is not. h_l is the two-sided Hausdorff distance
+    between level l and the full mesh, measured as the largest distance
+    (``RaycastingScene.compute_distance``) from ``samples`` points sampled uniformly on either
+    surface, and from all its vertices, to the other surface (a measurement from samples: it can
+    miss a larger distance between them). Results are cached per mesh (by content) in the process.
+    """
+    V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
+    key = (hashlib.sha1(V.tobytes() + F.tobytes()).hexdigest(), max_levels, min_faces, samples)
+    if key in _LEVELS_CACHE:
+        return _LEVELS_CACHE[key]
+    levels = []
+    if len(F) >= min_faces and max_levels > 0:
+        import open3d as o3d
+        full = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+        full.remove_duplicated_vertices()
+        closed = _closed(full)
+        o3d.utility.random.seed(0)
+        full_scene = _distance_scene(o3d, full)
+        full_pts = _surface_points(full, samples)
+        for level in range(1, max_levels + 1):
+            target = len(F) >> level
+            if target < min_faces // 2:
+                break
+            m = full.simplify_quadric_decimation(target)
+            m.remove_unreferenced_vertices()
+            if len(m.triangles) == 0 or (closed and not _closed(m)):
+                break
+            there = _distance_scene(o3d, m).compute_distance(o3d.core.Tensor(full_pts)).numpy().max()
+            back = full_scene.compute_distance(o3d.core.Tensor(_surface_points(m, samples))).numpy().max()
+            levels.append((np.asarray(m.vertices).copy(), np.asarray(m.triangles).astype(np.int64),
+                           float(max(there, back))))
+    _LEVELS_CACHE[key] = levels
+    return levels
+
+
+def _closed(mesh):
+    """Whether an open3d mesh is watertight with consistently wound triangles (trimesh's edge test)."""
+    import trimesh
+    tm = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=False)
+    return bool(len(tm.faces)) and tm.is_watertight and tm.is_winding_consistent
+
+
+def _distance_scene(o3d, mesh):
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.triangles, np.uint32)))
+    return scene
+
+
+def _surface_points(mesh, n):
+    """float32 (n + vertices, 3): n points sampled uniformly on ``mesh`` and its vertices."""
+    pts = np.asarray(mesh.sample_points_uniformly(n).points)
+    return np.vstack([pts, np.asarray(mesh.vertices)]).astype(np.float32)
+
+
+def _warp_mask(plan, rect, m):
+    """A bool mask over pinhole ``rect`` warped to the labelled image: (output rect, bool mask),
+    (rect, m) itself when nothing is warped, or (None, None)."""
+    out, res = warp_to_image(plan, rect, m.view(np.uint8))
+    return (out, res[0] > 0 if out is not None and plan.warped else m)
+
+
+def _planes(z_ranges):
+    """Near and far planes (m) around the z ranges [(z_min, z_max)] (1 % margins; 0.01, 1 for none)."""
+    if not z_ranges:
+        return 0.01, 1.0
+    near = max(min(z[0] for z in z_ranges) * 0.99, 1e-4)
+    return near, max(max(z[1] for z in z_ranges) * 1.01, near * 2)
+
+
+def _rect_minus(a, b):
+    """Rectangle ``a`` minus rectangle ``b``: a list of at most 4 disjoint rectangles."""
+    if not _overlaps(a, b):
+        return [a]
+    x0, y0, x1, y1 = a
+    bx0, by0, bx1, by1 = _intersect(a, b)
+    parts = [(x0, y0, x1, by0), (x0, by1, x1, y1), (x0, by0, bx0, by1), (bx1, by0, x1, by1)]
+    return [r for r in parts if r[0] < r[2] and r[1] < r[3]]
+
+
 class LabelRenderer:
     """Renders :class:`FrameLabels` for frames of known object poses.
 
@@ -240,11 +396,21 @@ class LabelRenderer:
     ids (1…65535); names: N object names; keypoints: N dicts name → (3,) metres in the mesh
     frame (or None); backend: 'pyrender' or 'raycast'; roi: render each object only inside the
     rectangle of its projected convex hull (with ROI_MARGIN_PX), else over the whole image (the
-    labels are the same; see the module docstring). One backend (and, for pyrender, one OpenGL
-    context) is kept for all frames; call :meth:`close` (or use ``with``) when done.
+    labels are the same; see the module docstring). passes: 'auto' (the pyrender backend: one
+    pass per group of overlapping rectangles, each object redrawn only where an overlap needs
+    it for the visible fractions; see :meth:`_draw_one_pass`) or 'per-object' (each object
+    alone in its rectangle, composited on the CPU; the raycast backend always works this way).
+    Both give the same labels (tested). lod_tolerance_px: levels of detail (pyrender backend only;
+    see the module docstring), 0 = always the full meshes. reuse: an object whose pose, level of
+    detail, rectangle and camera are bit-identical to the previous frame's is not drawn again:
+    its render alone is kept (per object, the last one) and the frame is composited on the CPU
+    (the per-object path; objects drawn alone use their own z range for the depth buffer, so a
+    render alone depends on nothing else and reusing it is exact). One backend (and, for pyrender, one
+    OpenGL context) is kept for all frames; call :meth:`close` (or use ``with``) when done.
     """
 
-    def __init__(self, meshes, ids, names, keypoints=None, backend="pyrender", roi=True):
+    def __init__(self, meshes, ids, names, keypoints=None, backend="pyrender", roi=True, passes="auto",
+                 lod_tolerance_px=LOD_TOLERANCE_PX, reuse=True):
         from .backends import make_backend
         n = len(meshes)
         if n == 0:
@@ -263,7 +429,15 @@ class LabelRenderer:
             if not np.all(np.isfinite(V)) or F.min() < 0 or F.max() >= len(V):
                 raise RenderError(f"object {name}: NaN vertices or triangle indices outside 0…{len(V) - 1}")
             self.meshes.append((V, F))
-        self.hull = [_hull_points(V) for V, _ in self.meshes]
+        tol = float(lod_tolerance_px)
+        if not math.isfinite(tol) or tol < 0:
+            raise RenderError(f"lod_tolerance_px: expected a finite number ≥ 0, got {lod_tolerance_px!r}")
+        self.lod_tolerance_px = tol if backend == "pyrender" else 0.0
+        levels = [mesh_levels(V, F) if self.lod_tolerance_px > 0 else [] for V, F in self.meshes]
+        #: per object, the measured Hausdorff distance (m) of each level of detail (level 0: 0)
+        self.lod_error = [np.array([0.0] + [h for _, _, h in lv]) for lv in levels]
+        # the hulls bound every level's silhouette and depth range
+        self.hull = [_hull_points(np.vstack([V] + [Vl for Vl, _, _ in lv])) for (V, _), lv in zip(self.meshes, levels)]
         self.ids = ids.astype(np.uint16)
         self.names = tuple(str(s) for s in names)
         kps = keypoints or [{}] * n
@@ -271,17 +445,26 @@ class LabelRenderer:
         self.keypoint_object = np.array([i for i, d in enumerate(kps) for _ in d], dtype=np.int64)
         self.keypoint_xyz = np.array([np.asarray(p, np.float64) for d in kps for p in d.values()]).reshape(-1, 3)
         self.roi = bool(roi)
+        if passes not in PASSES:
+            raise RenderError(f"passes: expected one of {', '.join(PASSES)}, got {passes!r}")
         self.backend_name = backend
-        self.backend = make_backend(backend, self.meshes)
+        self.backend = make_backend(backend, self.meshes, [[(Vl, Fl) for Vl, Fl, _ in lv] for lv in levels])
+        self.one_pass = passes == "auto" and hasattr(self.backend, "render_ids")
+        self.reuse = bool(reuse)
+        self._alone = {}                         # k → (key, depth of object k alone in its rectangle)
+        self._last_key = [None] * n              # what the last frame drew each object with
+        self._valid = {}                         # k → bytes of the last pose of k that passed check_transform
+        self.last_levels = []                    # the levels of detail the last frame drew (per object)
 
     @classmethod
-    def from_session(cls, session, backend="pyrender", roi=True, meshes=None):
+    def from_session(cls, session, backend="pyrender", roi=True, meshes=None, lod_tolerance_px=LOD_TOLERANCE_PX):
         """A renderer for the objects of a :class:`pipelines.session.Session` (meshes read with
         :func:`load_session_meshes`, unless ``meshes`` gives them already)."""
         if meshes is None:
             meshes = load_session_meshes(session)
         objs = list(session.objects.values())
-        return cls(meshes, [o.id for o in objs], [o.name for o in objs], [o.keypoints for o in objs], backend, roi)
+        return cls(meshes, [o.id for o in objs], [o.name for o in objs], [o.keypoints for o in objs], backend, roi,
+                   lod_tolerance_px=lod_tolerance_px)
 
     def __enter__(self):
         return self
@@ -317,79 +500,146 @@ class LabelRenderer:
                 r = (max(math.floor(u.min()) - ROI_MARGIN_PX, 0), max(math.floor(v.min()) - ROI_MARGIN_PX, 0),
                      min(math.ceil(u.max()) + 1 + ROI_MARGIN_PX, Wv), min(math.ceil(v.max()) + 1 + ROI_MARGIN_PX, Hv))
                 rects.append(r if r[0] < r[2] and r[1] < r[3] else None)
-        seen = [z for z in zr if z is not None]
-        near = max(min(z[0] for z in seen) * 0.99, 1e-4) if seen else 0.01
-        far = max(max(z[1] for z in seen) * 1.01, near * 2) if seen else 1.0
+        near, far = _planes([z for z in zr if z is not None])
         return rects, zr, near, far
 
     def _canvas(self, plan):
-        """Pinhole-image label (uint16 ids) and depth (float32) buffers of a warped plan, kept
-        zero between frames."""
+        """Pinhole-image label (uint16 ids) and depth (float32) buffers of a warped plan, zero
+        outside the rectangles ``self._dirty`` (those the last frame left labels in)."""
         key = tuple(plan.size)
         if getattr(self, "_canvas_key", None) != key:
             Wv, Hv = key
-            self._canvas_key = key
+            self._canvas_key, self._dirty = key, []
             self._canvas_buf = (np.zeros((Hv, Wv), np.uint16), np.zeros((Hv, Wv), np.float32))
         return self._canvas_buf
 
-    def _draw(self, plan, T, rects, zr, near, far, lab_c, dep_c):
-        """Render each seen object alone inside its own rectangle and composite it (nearest
-        wins) into the pinhole canvas. Returns (groups [rect covering overlapping rectangles],
-        alone {k: (rect, bool mask)}) where ``alone`` holds, for objects that a nearer object's
-        rectangle overlaps, the object's own silhouette inside that overlap (elsewhere nothing
-        can hide it, so its visible mask is its silhouette). lab_c, dep_c: the zeroed canvas
-        (the labelled image itself when nothing is warped). Larger rectangles are drawn first:
-        an object drawn where nothing is yet is copied, not compared."""
+    def _clean_canvas(self, keep):
+        """Zero the canvas where the last frame left labels and none of the rectangles ``keep``
+        (written this frame) lies; ``keep`` becomes the new ``self._dirty``."""
+        lab_c, dep_c = self._canvas_buf
+        for r in self._dirty:
+            parts = [r]
+            for q in keep:
+                parts = [p for part in parts for p in _rect_minus(part, q)]
+            for x0, y0, x1, y1 in parts:
+                lab_c[y0:y1, x0:x1] = 0
+                dep_c[y0:y1, x0:x1] = 0
+        self._dirty = list(keep)
+
+    def _levels(self, plan, zr):
+        """Per object, its level of detail this frame: the coarsest whose measured error seen at
+        the nearest z of the object's hull spans at most lod_tolerance_px
+        (error · max(fx, fy) / z_min); 0 (the full mesh) when none does or z_min ≤ 0."""
+        f = max(plan.cam[0], plan.cam[1])
+        out = []
+        for err, z in zip(self.lod_error, zr):
+            ok = np.flatnonzero(err * f <= self.lod_tolerance_px * z[0]) if z is not None and z[0] > 0 else ()
+            out.append(int(ok[-1]) if len(ok) else 0)
+        return out
+
+    def _draw(self, plan, T, rects, zr, levels, mask, depth):
+        """Render each seen object alone inside its own rectangle, warp it to the labelled image
+        (:func:`warp_to_image`; nearest-neighbour, so warping each object and then keeping the
+        nearest equals warping the composite) and composite it there (nearest wins) into
+        ``mask`` and ``depth`` (zero). Returns ``alone`` {k: (output rect, bool mask)}: for
+        objects that a possibly nearer object's rectangle overlaps, the object's own silhouette
+        over the output pixels that read from that overlap (elsewhere nothing can hide it, so
+        its visible mask is its silhouette). Larger rectangles are drawn first: an object drawn
+        where nothing is yet is copied, not compared. levels: per object, its level of detail."""
         drawn = sorted((k for k, r in enumerate(rects) if r is not None),
                        key=lambda k: -(rects[k][2] - rects[k][0]) * (rects[k][3] - rects[k][1]))
-        root = {k: k for k in drawn}
-
-        def find(k):
-            while root[k] != k:
-                k = root[k]
-            return k
-        for i, a in enumerate(drawn):
-            for b in drawn[i + 1:]:
-                if _overlaps(rects[a], rects[b]):
-                    root[find(a)] = find(b)
-        groups = {}
+        alone, done = {}, []
         for k in drawn:
-            groups.setdefault(find(k), []).append(k)
-        alone = {}
-        for i, k in enumerate(drawn):
-            x0, y0, x1, y1 = rects[k]
-            d = self.backend.render(plan.cam, rects[k], k, T[k], near, far)
-            cl, cd = lab_c[y0:y1, x0:x1], dep_c[y0:y1, x0:x1]
-            hit = d > 0
-            if any(_overlaps(rects[k], rects[j]) for j in drawn[:i]):
-                closer = hit & ((cd == 0) | (d < cd))
-                np.copyto(cd, d, where=closer)
-                np.copyto(cl, self.ids[k], where=closer)
-            else:                                # nothing drawn here yet (the canvas is zero)
-                cd[...] = d
-                np.multiply(hit, self.ids[k], out=cl)
+            layer = self._render_alone(plan, k, T[k], rects[k], zr[k], levels[k])
+            if layer is not None:
+                (x0, y0, x1, y1), d, lab = layer
+                cl, cd = mask[y0:y1, x0:x1], depth[y0:y1, x0:x1]
+                if any(_overlaps(layer[0], o) for o in done):
+                    closer = (d > 0) & ((cd == 0) | (d < cd))
+                    np.copyto(cd, d, where=closer)
+                    np.copyto(cl, lab, where=closer)
+                else:                            # nothing drawn here yet (the image is zero)
+                    cd[...] = d
+                    cl[...] = lab
+                done.append(layer[0])
             hide = _bounding([_intersect(rects[k], rects[j]) for j in drawn
                               if j != k and _overlaps(rects[k], rects[j]) and zr[j][0] < zr[k][1]])
-            if hide is not None:
-                hx0, hy0, hx1, hy1 = hide
-                alone[k] = (hide, d[hy0 - y0:hy1 - y0, hx0 - x0:hx1 - x0] > 0)
-        return [_bounding([rects[k] for k in ks]) for ks in groups.values()], alone
+            region = None if hide is None or layer is None else _output_region(plan, hide)
+            if region is not None and _overlaps(region, layer[0]):
+                ox0, oy0, ox1, oy1 = region = _intersect(region, layer[0])
+                x0, y0 = layer[0][:2]
+                alone[k] = (region, layer[1][oy0 - y0:oy1 - y0, ox0 - x0:ox1 - x0] > 0)
+        return alone
+
+    def _draw_key(self, plan, k, T, rect, level):
+        """What the render of object k alone depends on: camera, pose (bytes), rectangle, level."""
+        return (tuple(plan.cam), tuple(plan.size), plan.width, plan.height, T.tobytes(), tuple(rect), level)
+
+    def _render_alone(self, plan, k, T, rect, z_range, level):
+        """Object k alone in ``rect`` (near and far planes from its own z range), warped to the
+        labelled image: (output rect, depth float32, ids uint16) over it, or None when no output
+        pixel reads from ``rect``; the previous one (read-only) when :meth:`_draw_key` is
+        unchanged and ``reuse`` is on."""
+        key = self._draw_key(plan, k, T, rect, level)
+        last = self._alone.get(k)
+        if self.reuse and last is not None and last[0] == key:
+            return last[1]
+        near, far = _planes([z_range])
+        d = self.backend.render(plan.cam, rect, k, T, near, far, level=level)
+        out, res = warp_to_image(plan, rect, d)
+        layer = None if out is None else (out, res[0], (res[0] > 0).astype(np.uint16) * self.ids[k])
+        if self.reuse:
+            self._alone[k] = (key, layer)
+        return layer
+
+    def _draw_one_pass(self, plan, T, rects, zr, near, far, lab_c, dep_c, levels):
+        """Render the seen objects group by group, one pass each, into the pinhole canvas
+        ``lab_c``, ``dep_c`` (the labelled image when nothing is warped). Returns (the group
+        rectangles, ``alone`` as :meth:`_draw` returns it: silhouettes warped to the image).
+
+        Rectangles that overlap are joined into groups, and groups whose bounding rectangles
+        overlap are joined too, so the group rectangles are disjoint. Each group is drawn in one
+        pass (:meth:`PyrenderBackend.render_ids`, nearest wins by the depth test) straight into
+        the canvas, farthest first (by the near end of each object's z range), so that an object
+        hidden by one drawn after it has already marked those pixels with its silhouette bit.
+        An object k that a nearer object's rectangle overlaps gets, as before, its silhouette
+        inside that overlap (``alone``); for it to be complete, k is drawn a second time (behind
+        the final surface) only where a rectangle of an object drawn before k and possibly nearer
+        overlaps its own. Objects past the stencil's bits are rendered alone there instead."""
+        from .backends import STENCIL_BITS
+        groups = _disjoint_groups(rects)
+        alone = {}
+        for box, ks in groups:
+            ks = sorted(ks, key=lambda k: -zr[k][0])
+            hide, redraw = {}, []
+            for i, k in enumerate(ks):
+                hiders = [j for j in ks if j != k and _overlaps(rects[k], rects[j]) and zr[j][0] < zr[k][1]]
+                region = _bounding([_intersect(rects[k], rects[j]) for j in hiders])
+                if region is None:
+                    continue
+                hide[k] = region
+                earlier = _bounding([_intersect(rects[k], rects[j]) for j in hiders if j in ks[:i]])
+                if earlier is not None and k < STENCIL_BITS:
+                    redraw.append((k, T[k], earlier))
+            hide_rect = _bounding([r for k, r in hide.items() if k < STENCIL_BITS])
+            x0, y0, x1, y1 = box
+            bits = self.backend.render_ids(plan.cam, plan.size, box, [(k, T[k], self.ids[k]) for k in ks], near, far,
+                                           dep_c[y0:y1, x0:x1], lab_c[y0:y1, x0:x1], redraw, hide_rect, levels)
+            for k, (hx0, hy0, hx1, hy1) in hide.items():
+                if k < STENCIL_BITS:
+                    sub = bits[hy0 - hide_rect[1]:hy1 - hide_rect[1], hx0 - hide_rect[0]:hx1 - hide_rect[0]]
+                    alone[k] = (hide[k], (sub & np.uint8(1 << k)) != 0)
+                else:                                # drawn alone, after the group was read back
+                    alone[k] = (hide[k], self.backend.render(plan.cam, hide[k], k, T[k], near, far, levels[k]) > 0)
+        return [box for box, _ in groups], {k: _warp_mask(plan, r, m) for k, (r, m) in alone.items()}
 
     @staticmethod
-    def _to_image(plan, groups, lab_c, dep_c, mask, depth):
-        """Copy (or warp) the canvas rectangles ``groups`` into the labelled image's mask and depth."""
-        for g in groups:
-            gx0, gy0, gx1, gy1 = g
-            out, res = warp_to_image(plan, g, lab_c[gy0:gy1, gx0:gx1], dep_c[gy0:gy1, gx0:gx1])
-            if out is None:
-                continue
-            x0, y0, x1, y1 = out
-            if len(groups) == 1:
-                mask[y0:y1, x0:x1], depth[y0:y1, x0:x1] = res
-            else:                                # group rectangles may share pixels: paste objects only
-                sel = res[0] > 0
-                mask[y0:y1, x0:x1][sel] = res[0][sel]
-                depth[y0:y1, x0:x1][sel] = res[1][sel]
+    def _to_image(plan, boxes, lab_c, dep_c, mask, depth):
+        """Warp the canvas into the labelled image's mask and depth, over the output pixels that
+        read from the rectangles ``boxes`` (the canvas is zero elsewhere, so output regions that
+        overlap get the same values from either rectangle)."""
+        for g in boxes:
+            warp_to_image(plan, g, lab_c, dep_c, dst=(mask, depth), origin=(0, 0))
 
     def render(self, plan, T_cam_obj, camera="", frame=-1, time=float("nan")):
         """Labels of one frame.
@@ -398,6 +648,7 @@ class LabelRenderer:
         camera frame, metres, NaN (any entry) for an absent object; camera, frame, time are
         copied into the result. Returns :class:`FrameLabels`.
         """
+        import cv2
         N = len(self.meshes)
         T_cam_obj = np.asarray(T_cam_obj, dtype=np.float64)
         if T_cam_obj.shape != (N, 4, 4):
@@ -408,7 +659,9 @@ class LabelRenderer:
         T_img = np.full((N, 4, 4), np.nan)
         T = [None] * N
         for k in np.flatnonzero(present):
-            check_transform(T_cam_obj[k], name=f"T_cam_{self.names[k]} (frame {frame})")
+            if self._valid.get(k) != T_cam_obj[k].tobytes():     # checked already when unchanged
+                check_transform(T_cam_obj[k], name=f"T_cam_{self.names[k]} (frame {frame})")
+                self._valid[k] = T_cam_obj[k].tobytes()
             T_img[k] = Rimg @ T_cam_obj[k]
             T[k] = T_img[k]
         W, H = plan.width, plan.height
@@ -417,36 +670,40 @@ class LabelRenderer:
         px_visib, px_all = np.zeros(N, np.int64), np.zeros(N, np.int64)
         bbox_visib, bbox_obj = np.full((N, 4), -1, np.int32), np.full((N, 4), -1, np.int32)
         rects, zr, near, far = self._object_rects(plan, T)
-        groups, alone = [], {}
-        if not plan.warped:                      # the labelled image is the pinhole image
-            if any(r is not None for r in rects):
-                groups, alone = self._draw(plan, T, rects, zr, near, far, mask, depth)
-        else:
+        levels = self.last_levels = self._levels(plan, zr)     # kept for inspection
+        keys = [None if r is None else self._draw_key(plan, k, T[k], r, levels[k]) for k, r in enumerate(rects)]
+        # an object drawn as in the last frame: render the frame object by object, reusing its render
+        again = self.reuse and any(a is not None and a == b for a, b in zip(keys, self._last_key))
+        self._last_key = keys
+        one_pass = self.one_pass and not again
+        alone = {}
+        seen = any(r is not None for r in rects)
+        if seen and not one_pass:                # each object alone, composited in the image
+            alone = self._draw(plan, T, rects, zr, levels, mask, depth)
+        elif seen and not plan.warped:           # the labelled image is the pinhole image
+            _, alone = self._draw_one_pass(plan, T, rects, zr, near, far, mask, depth, levels)
+        elif seen:
             lab_c, dep_c = self._canvas(plan)
             try:
-                if any(r is not None for r in rects):
-                    groups, alone = self._draw(plan, T, rects, zr, near, far, lab_c, dep_c)
-                self._to_image(plan, groups, lab_c, dep_c, mask, depth)
-            finally:                             # leave the canvas zero for the next frame
-                for r in rects:
-                    if r is not None:
-                        lab_c[r[1]:r[3], r[0]:r[2]] = 0
-                        dep_c[r[1]:r[3], r[0]:r[2]] = 0
+                groups, alone = self._draw_one_pass(plan, T, rects, zr, near, far, lab_c, dep_c, levels)
+            except BaseException:
+                lab_c[...], dep_c[...], self._dirty = 0, 0, []
+                raise
+            self._clean_canvas(groups)           # the read back cleared the pixels of its groups
+            self._to_image(plan, groups, lab_c, dep_c, mask, depth)
         for k, r in enumerate(rects):            # statistics on the labelled image
             if r is None:
                 continue
             out = _output_region(plan, r)
-            vis = None
             if out is not None:
-                vis = mask[out[1]:out[3], out[0]:out[2]] == self.ids[k]
-                px_visib[k] = np.count_nonzero(vis)
+                vis = cv2.compare(mask[out[1]:out[3], out[0]:out[2]], int(self.ids[k]), cv2.CMP_EQ)
+                px_visib[k] = cv2.countNonZero(vis)
                 bbox_visib[k] = _bbox(vis, out[:2])
             px_all[k], bbox_obj[k] = px_visib[k], bbox_visib[k]
             if k in alone:                       # add the hidden pixels of the object alone
-                ar, m = alone[k]
-                ro, res = warp_to_image(plan, ar, m.view(np.uint8))
+                ro, m = alone[k]
                 if ro is not None:
-                    hidden = (res[0] > 0) & (mask[ro[1]:ro[3], ro[0]:ro[2]] != self.ids[k])
+                    hidden = m & (mask[ro[1]:ro[3], ro[0]:ro[2]] != self.ids[k])
                     n_hidden = np.count_nonzero(hidden)
                     if n_hidden:
                         px_all[k] += n_hidden
@@ -542,7 +799,8 @@ def _as_session(session):
     return session
 
 
-def render_session(session, camera_key=None, backend="pyrender", roi=True, progress=True, meshes=None):
+def render_session(session, camera_key=None, backend="pyrender", roi=True, progress=True, meshes=None,
+                   lod_tolerance_px=LOD_TOLERANCE_PX):
     """Render the labels of every frame of a session.
 
     session: :class:`pipelines.session.Session` or the path of ``session.yaml`` (or its folder);
@@ -552,13 +810,13 @@ def render_session(session, camera_key=None, backend="pyrender", roi=True, progr
     Yields ``(camera_key, frame_index, FrameLabels)`` frame by frame, cameras in turn. Frame
     images are not read. One renderer serves all frames and is closed when the iteration ends.
     meshes: the objects' meshes already read by :func:`load_session_meshes` (or
-    :func:`check_inputs`), else they are read here.
+    :func:`check_inputs`), else they are read here. lod_tolerance_px: see :class:`LabelRenderer`.
     """
     session = _as_session(session)
     keys = camera_keys(session, camera_key)
     from tqdm import tqdm
     total = sum(len(session.cameras[k]) for k in keys)
-    renderer = LabelRenderer.from_session(session, backend, roi, meshes)
+    renderer = LabelRenderer.from_session(session, backend, roi, meshes, lod_tolerance_px)
     names = list(session.objects)
     try:
         with tqdm(total=total, disable=not progress, file=sys.stderr, unit="frame", desc="render") as bar:
@@ -578,12 +836,14 @@ class SessionLabels:
     """A labels source for the packager (:func:`pipelines.dataset.package_session`): called with
     ``(session, camera_key)`` it yields ``(camera_key, frame_index, FrameLabels)`` for every frame
     of that camera, rendered by :func:`render_session` with ``backend`` (no progress bar).
-    ``labels_source`` (the backend name) is what the training set records, and what ``--resume``
-    compares. The packager takes labels this way, and never imports the renderer itself."""
+    ``labels_source`` (the backend name, and with pyrender levels of detail their tolerance, e.g.
+    ``"pyrender lod 0.25px"``) is what the training set records, and what ``--resume`` compares.
+    The packager takes labels this way, and never imports the renderer itself."""
 
-    def __init__(self, backend: str = "pyrender", roi: bool = True):
+    def __init__(self, backend: str = "pyrender", roi: bool = True, lod_tolerance_px: float = LOD_TOLERANCE_PX):
         self.backend, self.roi = str(backend), bool(roi)
-        self.labels_source = self.backend
+        self.lod_tolerance_px = float(lod_tolerance_px) if self.backend == "pyrender" else 0.0
+        self.labels_source = self.backend + (f" lod {self.lod_tolerance_px:g}px" if self.lod_tolerance_px > 0 else "")
         self._meshes = None                 # (mesh key, meshes) read by check()
 
     def check(self, session, camera_keys=None):
@@ -595,16 +855,21 @@ class SessionLabels:
     def __call__(self, session, camera_key: str):
         meshes = self._meshes[1] if self._meshes and self._meshes[0] == _mesh_key(session) else None
         return render_session(session, camera_key=camera_key, backend=self.backend, roi=self.roi, progress=False,
-                              meshes=meshes)
+                              meshes=meshes, lod_tolerance_px=self.lod_tolerance_px)
 
     def __repr__(self):
-        return f"SessionLabels({self.backend!r}, roi={self.roi})"
+        return f"SessionLabels({self.backend!r}, roi={self.roi}, lod_tolerance_px={self.lod_tolerance_px:g})"
 
 
-def session_labels(backend: str = "pyrender", roi: bool = True) -> SessionLabels:
+def session_labels(backend: str = "pyrender", roi: bool = True,
+                   lod_tolerance_px: float = LOD_TOLERANCE_PX) -> SessionLabels:
     """The labels source of :func:`pipelines.dataset.package_session` that renders with
-    ``backend`` ('pyrender' or 'raycast'); see :class:`SessionLabels`."""
+    ``backend`` ('pyrender' or 'raycast'), pyrender with levels of detail within
+    ``lod_tolerance_px`` (0: full meshes); see :class:`SessionLabels`."""
     from .backends import BACKENDS
     if backend not in BACKENDS:
         raise RenderError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
-    return SessionLabels(backend, roi)
+    tol = float(lod_tolerance_px)
+    if not math.isfinite(tol) or tol < 0:
+        raise RenderError(f"lod_tolerance_px: expected a finite number ≥ 0, got {lod_tolerance_px!r}")
+    return SessionLabels(backend, roi, tol)
