@@ -66,6 +66,7 @@ bench: setup
 	$(PY) bench/render.py
 	$(PY) bench/plugin_latency.py
 	$(PY) bench/replay_load.py
+	$(PY) bench/capture.py
 	MPLBACKEND=Agg $(PY) bench/demo.py
 
 # The VNC-in-a-browser test (tests/test_desktop.py): docker/entrypoint.sh --desktop-only on a

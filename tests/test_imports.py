@@ -14,6 +14,10 @@ Rules (DESIGN.md, "Dependency direction"):
   library core; the ``demo`` subcommand comes in through an entry point) but itself;
 - no import cycles between modules.
 
+One edge is allowed across these rules, in :data:`ALLOWED_EDGES`: the live capture's rospy side
+(``ambf_plugin.capture``, issue 15) feeds the ROS-free capture workflow of
+``pipelines.registration``; nothing else of ``ambf_plugin`` reaches the algorithms.
+
 A forbidden edge is reported as ``file:line importer -> imported``.
 """
 
@@ -28,6 +32,8 @@ from conftest import REPO
 PACKAGES = ("pipelines", "ambf_plugin")
 #: what the restricted layers may import of the toolkit
 CORE = ("pipelines.geometry", "pipelines.io", "pipelines.errors")
+#: edges (importer, imported) a restricted layer may take besides CORE
+ALLOWED_EDGES = {("ambf_plugin.capture", "pipelines.registration.capture_files")}
 #: restricted layer -> its own package (always allowed to itself)
 RESTRICTED = ("pipelines.session", "pipelines.render", "pipelines.dataset", "ambf_plugin")
 #: module (or package) -> what it may import of ours, besides itself
@@ -147,6 +153,8 @@ def forbidden_edges(edges):
     """Edges that break the rules of the module docstring."""
     bad = []
     for e in edges:
+        if (e.importer, e.imported) in ALLOWED_EDGES:
+            continue
         layer = next((r for r in RESTRICTED if _within(e.importer, r)), None)
         if layer is not None:
             own = "ambf_plugin" if layer == "ambf_plugin" else layer

@@ -159,20 +159,28 @@ def bag_topics(path):
         reader.close()
 
 
-def _messages(path, topic, allowed):
-    """Yield (msgtype, bag time s, deserialised message) of ``topic``, checking its type. A bag
+def bag_messages(path, topics):
+    """Yield (topic, msgtype, bag time s, deserialised message) of several topics interleaved in
+    record order. topics: topic → the message types allowed on it (e.g. ``("geometry_msgs/msg/
+    PoseStamped",)``); a topic missing from the bag or of another type raises FileFormatError. A bag
     that turns out damaged part way (a bad chunk, a truncated file, a message that does not
     deserialise) raises one FileFormatError naming the bag and how far it got."""
     reader = _open(path)
     try:
-        conns = [c for c in reader.connections if c.topic == topic]
-        if not conns:
-            topics = sorted({c.topic for c in reader.connections})
-            raise FileFormatError(path, None, f"topic {topic!r} is not in the bag (topics: {', '.join(topics) or 'none'})")
-        bad = {c.msgtype for c in conns} - set(allowed)
-        if bad:
-            raise FileFormatError(path, None, f"topic {topic!r} has type {', '.join(sorted(bad))}, "
-                                  f"expected {' or '.join(allowed)}")
+        by_topic = {}
+        for c in reader.connections:
+            by_topic.setdefault(c.topic, []).append(c)
+        conns = []
+        for topic, allowed in topics.items():
+            cs = by_topic.get(topic)
+            if not cs:
+                raise FileFormatError(path, None, f"topic {topic!r} is not in the bag (topics: "
+                                                  f"{', '.join(sorted(by_topic)) or 'none'})")
+            bad = {c.msgtype for c in cs} - set(allowed)
+            if bad:
+                raise FileFormatError(path, None, f"topic {topic!r} has type {', '.join(sorted(bad))}, "
+                                      f"expected {' or '.join(allowed)}")
+            conns += cs
         n = 0
         it = reader.messages(connections=conns)
         while True:
@@ -183,12 +191,19 @@ def _messages(path, topic, allowed):
                 conn, stamp_ns, raw = item
                 msg = reader.deserialize(raw, conn.msgtype)
             except Exception as e:               # rosbags ReaderError / AnyReaderError, struct, zlib, lz4 ...
-                raise FileFormatError(path, None, f"damaged bag: {topic} message {n + 1} cannot be read "
+                where = f"{conns[0].topic} " if len(topics) == 1 else ""
+                raise FileFormatError(path, None, f"damaged bag: {where}message {n + 1} cannot be read "
                                                   f"({_reason(e)})") from None
             n += 1
-            yield conn.msgtype, stamp_ns * 1e-9, msg
+            yield conn.topic, conn.msgtype, stamp_ns * 1e-9, msg
     finally:
         reader.close()
+
+
+def _messages(path, topic, allowed):
+    """Yield (msgtype, bag time s, deserialised message) of one topic (see :func:`bag_messages`)."""
+    for _, msgtype, t, msg in bag_messages(path, {topic: allowed}):
+        yield msgtype, t, msg
 
 
 def stamp_seconds(header):
