@@ -23,7 +23,9 @@ before). The session is the drilling sequence of the sample session
 of the frame) with its ground-truth poses, as it is (2 s) and looped to 10 s (``--loops``).
 Frames/s counts labelled frames (both cameras); real-time factor = labelled frames/s ÷ recorded
 frames/s (60 for a 30 fps stereo pair); ≥ 1 is faster than the recording. The figures include
-every start-up (imports, GL contexts, camera set-up, worker processes). Target: ≥ 1 (≥ 60
+every start-up (GL contexts, camera set-up, worker processes; the process's caches are emptied
+before each run, only the imports are warm; the levels of detail are read from their store, except
+in the "first run" row, which measures them as the first run on a new mesh does). Target: ≥ 1 (≥ 60
 labelled frames/s) on 2 cores.
 
 Prints Markdown. Each figure is the best of ``--repeat`` runs (default 2); (d) runs baseline and
@@ -201,6 +203,7 @@ def baseline_by_hand(session, path):
 
 def bench_realtime(root, repeat, loops):
     from pipelines.dataset.writer import _worker_count
+    from pipelines.render import labels as render_labels
     from pipelines.render import session_labels
     cores = len(os.sched_getaffinity(0))
     print(f"## (d) real-time factor: label + package a 30 fps 640×480 stereo session ({cores} cores, "
@@ -211,17 +214,29 @@ def bench_realtime(root, repeat, loops):
         session = read_session(sample_stereo_session(root / f"rt{n_loops}{'n' * noise}", n_loops, noise))
         frames = sum(len(c) for c in session.cameras.values())
         runs = {"baseline: render_session + h5py gzip-4 by hand": None, "package workers=1": 1,
+                "package workers=1, first run (empty level-of-detail store)": "first",
                 f"package workers=None ({_worker_count(None, frames)} here)": "default",
                 f"package workers={cores}": cores}
         best = {}
         for _ in range(repeat):
             for name, w in runs.items():
+                render_labels._FUTURES.clear()       # no camera plan or level of detail kept from a run before
+                store = os.environ.get("AMBFPP_CACHE")
+                if w == "first":                     # the levels of detail measured, as in a first run
+                    os.environ["AMBFPP_CACHE"] = tempfile.mkdtemp(dir=root)
                 if w is None:
                     sec = baseline_by_hand(session, root / "by_hand.h5")
+                elif w == "first":
+                    sec = package_session(session, root / "rt.h5", labels=session_labels("pyrender"), progress=False,
+                                          workers=1).seconds
                 else:
                     r = package_session(session, root / "rt.h5", labels=session_labels("pyrender"), progress=False,
                                         workers=None if w == "default" else w)
                     sec = r.seconds
+                if store is None:
+                    os.environ.pop("AMBFPP_CACHE", None)
+                else:
+                    os.environ["AMBFPP_CACHE"] = store
                 best[name] = min(best.get(name, sec), sec)
         base = best[next(iter(runs))]
         recorded = frames / (len(next(iter(session.cameras.values()))) / FPS)

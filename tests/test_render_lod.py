@@ -151,3 +151,23 @@ def test_cli_default_tolerance_is_the_renderers():
     assert p.parse_args(["package", "s", "-o", "o.h5", "--lod-tolerance", "0"]).lod_tolerance == 0.0
     with pytest.raises(SystemExit):
         p.parse_args(["package", "s", "-o", "o.h5", "--lod-tolerance", "-1"])
+
+
+def test_levels_are_stored_between_processes_and_a_bad_file_is_replaced(meshes, tmp_path, monkeypatch):
+    """The measured levels are written under $AMBFPP_CACHE/lod and read back equal; a damaged
+    file is measured again and replaced."""
+    from pipelines.render import labels as L
+    monkeypatch.setenv("AMBFPP_CACHE", str(tmp_path))
+    V, F = meshes[1]
+    key = ("levels", "x", 5, 1000, 3000)
+    first = L._stored_mesh_levels(key, V, F, 5, 1000, 3000)
+    files = list((tmp_path / "lod").glob("x-*.npz"))
+    assert len(files) == 1 and first
+    again = L._stored_mesh_levels(key, V, F, 5, 1000, 3000)
+    for (Va, Fa, ha), (Vb, Fb, hb) in zip(first, again, strict=True):
+        np.testing.assert_array_equal(Va, Vb)
+        np.testing.assert_array_equal(Fa, Fb)
+        assert ha == hb
+    files[0].write_bytes(b"not an npz")
+    third = L._stored_mesh_levels(key, V, F, 5, 1000, 3000)
+    assert len(third) == len(first) and np.load(files[0])["n"] == len(first)

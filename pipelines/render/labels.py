@@ -36,11 +36,32 @@ import math
 import os
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import RenderError
 from ..geometry import check_transform
+
+#: results computed once per process, possibly ahead of use in a background thread: key → Future
+_FUTURES = {}
+_FUTURES_LOCK = __import__("threading").Lock()
+_POOL = []
+
+
+def _once(key, fn, *args):
+    """The Future of ``fn(*args)``, computed once per process for ``key``: submitted to a small
+    background thread pool the first time (OpenCV and open3d release the GIL while they work), so
+    that a caller that asks early (:meth:`SessionLabels.check`) has it ready when the renderer
+    needs it; later calls get the same Future. A failed computation raises from ``result()``."""
+    with _FUTURES_LOCK:
+        fut = _FUTURES.get(key)
+        if fut is None:
+            if not _POOL:
+                from concurrent.futures import ThreadPoolExecutor
+                _POOL.append(ThreadPoolExecutor(max_workers=2, thread_name_prefix="ambfpp-render-setup"))
+            fut = _FUTURES[key] = _POOL[0].submit(fn, *args)
+        return fut
 
 #: pixels added around the rectangle of each object's projected convex hull before it is rendered
 ROI_MARGIN_PX = 2
@@ -120,6 +141,23 @@ class CameraPlan:
     @property
     def warped(self):
         return self.map_xy is not None
+
+
+def cached_camera_plan(model, rectified=False):
+    """:func:`camera_plan`, computed once per process for a camera model (by its parameters) and
+    possibly ahead of use (:func:`prefetch_camera_plans`)."""
+    parts = [model.width, model.height, bool(rectified)]
+    for a in ((model.P, model.R) if rectified else (model.K, model.dist)):
+        parts.append(np.asarray(a, np.float64).tobytes())
+    return _once(("plan", *parts), camera_plan, model, rectified)
+
+
+def prefetch_camera_plans(session, camera_keys=None) -> None:
+    """Start computing the camera plans of ``camera_keys`` (None: all) of a session in the
+    background (an undistortion map takes ~0.2 s a 640×480 camera), for the renders that follow."""
+    for key in (session.cameras if camera_keys is None else camera_keys):
+        cam = session.cameras[key]
+        cached_camera_plan(cam.model, cam.rectified)
 
 
 def camera_plan(model, rectified=False):
@@ -297,9 +335,6 @@ def _disjoint_groups(rects):
     return groups
 
 
-_LEVELS_CACHE = {}
-
-
 def mesh_levels(V, F, max_levels=LOD_MAX_LEVELS, min_faces=LOD_MIN_FACES, samples=LOD_SAMPLES):
     """Levels of detail of one mesh, with their measured error.
 
@@ -315,10 +350,59 @@ def mesh_levels(V, F, max_levels=LOD_MAX_LEVELS, min_faces=LOD_MIN_FACES, sample
     surface, and from all its vertices, to the other surface (a measurement from samples: it can
     miss a larger distance between them). Results are cached per mesh (by content) in the process.
     """
+    return _levels_future(V, F, max_levels, min_faces, samples).result()
+
+
+def _levels_future(V, F, max_levels=LOD_MAX_LEVELS, min_faces=LOD_MIN_FACES, samples=LOD_SAMPLES):
+    """The Future of one mesh's levels (see :func:`_once`), started if it is not yet."""
     V, F = np.asarray(V, np.float64), np.asarray(F, np.int64)
-    key = (hashlib.sha1(V.tobytes() + F.tobytes()).hexdigest(), max_levels, min_faces, samples)
-    if key in _LEVELS_CACHE:
-        return _LEVELS_CACHE[key]
+    key = ("levels", hashlib.sha1(V.tobytes() + F.tobytes()).hexdigest(), max_levels, min_faces, samples)
+    return _once(key, _stored_mesh_levels, key, V, F, max_levels, min_faces, samples)
+
+
+#: version of the stored levels of detail; a change of the method makes a new one
+LOD_STORE_VERSION = 1
+
+
+def lod_store() -> Path:
+    """The folder that keeps measured levels of detail between runs: ``$AMBFPP_CACHE/lod`` when
+    the variable is set, else ``~/.cache/ambfpp/lod``."""
+    base = os.environ.get("AMBFPP_CACHE")
+    return (Path(base) if base else Path.home() / ".cache" / "ambfpp") / "lod"
+
+
+def _stored_mesh_levels(key, V, F, max_levels, min_faces, samples):
+    """:func:`_mesh_levels`, kept on disk (:func:`lod_store`, one .npz per mesh content and
+    parameters, written to a temporary file and renamed) so that the next process with the same
+    mesh reads them instead of measuring them again (about 1 s for a 20 000-triangle mesh). A file
+    that does not read is measured again and replaced; a folder that cannot be written is skipped."""
+    path = lod_store() / f"{key[1]}-{max_levels}-{min_faces}-{samples}-v{LOD_STORE_VERSION}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            n = int(z["n"])
+            return [(z[f"v{i}"], z[f"f{i}"].astype(np.int64), float(z[f"h{i}"])) for i in range(n)]
+    except (OSError, KeyError, ValueError):
+        pass
+    levels = _mesh_levels(V, F, max_levels, min_faces, samples)
+    arrays = {"n": np.array(len(levels))}
+    for i, (Vl, Fl, h) in enumerate(levels):
+        arrays.update({f"v{i}": Vl, f"f{i}": Fl, f"h{i}": np.array(h)})
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except OSError:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+    return levels
+
+
+def _mesh_levels(V, F, max_levels, min_faces, samples):
+    """The work of :func:`mesh_levels` (not cached)."""
     levels = []
     if len(F) >= min_faces and max_levels > 0:
         import open3d as o3d
@@ -340,7 +424,6 @@ def mesh_levels(V, F, max_levels=LOD_MAX_LEVELS, min_faces=LOD_MIN_FACES, sample
             back = full_scene.compute_distance(o3d.core.Tensor(_surface_points(m, samples))).numpy().max()
             levels.append((np.asarray(m.vertices).copy(), np.asarray(m.triangles).astype(np.int64),
                            float(max(there, back))))
-    _LEVELS_CACHE[key] = levels
     return levels
 
 
@@ -816,13 +899,14 @@ def render_session(session, camera_key=None, backend="pyrender", roi=True, progr
     keys = camera_keys(session, camera_key)
     from tqdm import tqdm
     total = sum(len(session.cameras[k]) for k in keys)
+    prefetch_camera_plans(session, keys)                # in the background while the renderer starts
     renderer = LabelRenderer.from_session(session, backend, roi, meshes, lod_tolerance_px)
     names = list(session.objects)
     try:
         with tqdm(total=total, disable=not progress, file=sys.stderr, unit="frame", desc="render") as bar:
             for key in keys:
                 cam = session.cameras[key]
-                plan = camera_plan(cam.model, cam.rectified)
+                plan = cached_camera_plan(cam.model, cam.rectified).result()
                 poses = np.stack([cam.poses[n] for n in names], axis=1)            # (F, N, 4, 4)
                 for i in range(len(cam)):
                     labels = renderer.render(plan, poses[i], key, i, float(cam.times[i]))
@@ -850,7 +934,18 @@ class SessionLabels:
         """Check the session's inputs before the packager writes anything (:func:`check_inputs`:
         every frame image of ``camera_keys`` (None: all cameras) and the meshes); the meshes
         read are kept for the calls that follow."""
-        self._meshes = (_mesh_key(session), check_inputs(session, camera_keys))
+        meshes = check_inputs(session, camera_keys)
+        self._meshes = (_mesh_key(session), meshes)
+        prefetch_camera_plans(session, camera_keys)     # set-up work starts now, in the background
+        if self.lod_tolerance_px > 0:
+            for V, F in meshes:
+                _levels_future(V, F)
+
+    def __getstate__(self):
+        """Pickled without the meshes read by :meth:`check` (a worker reads its own)."""
+        state = dict(self.__dict__)
+        state["_meshes"] = None
+        return state
 
     def __call__(self, session, camera_key: str):
         meshes = self._meshes[1] if self._meshes and self._meshes[0] == _mesh_key(session) else None
