@@ -128,9 +128,10 @@ def test_a_worker_that_dies_is_one_error_and_resume_finishes_the_file(session_pa
     msg = str(e.value)
     assert "\n" not in msg and "label worker" in msg and "was killed by signal SIGKILL" in msg
     assert "--resume" in msg and str(out) + ".partial" in msg
-    # the frames it sent before it died may not have left its queue: the error names the first missing one
+    # the frames it sent before it died (right 1 and 3: frame i goes to worker i mod 2) may not have
+    # left its queue: the error names the first missing one, never one after the frame it died on
     missing = int(msg.split("while labelling camera right frame ")[1].split(";")[0])
-    assert 3 <= missing <= 5
+    assert 1 <= missing <= 5
     assert not out.exists()
     with h5py.File(out.with_name("train.h5.partial"), "r") as f:
         assert not f.attrs["complete"] and f["cameras/left"].attrs["frames_done"] == 9
