@@ -220,7 +220,7 @@ def bench_realtime(root, repeat, loops):
         best = {}
         for _ in range(repeat):
             for name, w in runs.items():
-                render_labels._FUTURES.clear()       # no camera plan or level of detail kept from a run before
+                render_labels.forget_setup()         # no camera plan or level of detail kept from a run before
                 store = os.environ.get("AMBFPP_CACHE")
                 if w == "first":                     # the levels of detail measured, as in a first run
                     os.environ["AMBFPP_CACHE"] = tempfile.mkdtemp(dir=root)

@@ -89,7 +89,7 @@ the default, readable by any HDF5 reader: h5py and numpy are all a trainer needs
 says so), ``none``. Why gzip level 1 is the default: the default must stay readable without
 hdf5plugin, which rules out blosc and zstd, and lzf is h5py's alone; deflate at level 1 is
 written by ISA-L's encoder (python-isal, a dependency of the writing side; zlib's when it is
-missing), about 10× faster than zlib's level 1 at the same size on 640×480 frames
+missing), an order of magnitude faster than zlib's level 1 at the same size on 640×480 frames
 (``bench/dataset.py`` part (e)), and it is still a standard zlib stream that every HDF5 reader
 inflates. The packager compresses gzip chunks in threads and stores them with
 ``write_direct_chunk``; they read back as HDF5's own gzip chunks do.

@@ -893,9 +893,9 @@ def _labels_function(labels):
 # --------------------------------------------------------------------------- image chunks
 def _deflate_function():
     """The deflate encoder of the chunk threads: ``(bytes, level) -> zlib stream``. ISA-L's
-    (python-isal, levels 0–3) when it is installed, for gzip levels ≤ 3: on 640×480 frames it
-    compresses rgb + depth + mask in about 4.5 ms of one core where zlib level 1 takes 21 ms, for
-    an rgb chunk about 10 % larger (and a smaller mask chunk). Either writes a standard zlib stream,
+    (python-isal, levels 0–3) when it is installed, for gzip levels ≤ 3: an order of magnitude
+    faster than zlib's level 1 on 640×480 frames at about the same size (``bench/dataset.py``
+    part (e)). Either writes a standard zlib stream,
     so every HDF5 reader inflates it through the ordinary deflate filter; zlib (the level as HDF5
     would use it) otherwise."""
     try:

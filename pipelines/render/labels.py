@@ -35,6 +35,7 @@ import hashlib
 import math
 import os
 import sys
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,8 +46,8 @@ from ..geometry import check_transform
 
 #: results computed once per process, possibly ahead of use in a background thread: key → Future
 _FUTURES = {}
-_FUTURES_LOCK = __import__("threading").Lock()
-_POOL = []
+_FUTURES_LOCK = threading.Lock()
+_SETUP_POOL = None
 
 
 def _once(key, fn, *args):
@@ -54,14 +55,22 @@ def _once(key, fn, *args):
     background thread pool the first time (OpenCV and open3d release the GIL while they work), so
     that a caller that asks early (:meth:`SessionLabels.check`) has it ready when the renderer
     needs it; later calls get the same Future. A failed computation raises from ``result()``."""
+    global _SETUP_POOL
     with _FUTURES_LOCK:
         fut = _FUTURES.get(key)
         if fut is None:
-            if not _POOL:
+            if _SETUP_POOL is None:
                 from concurrent.futures import ThreadPoolExecutor
-                _POOL.append(ThreadPoolExecutor(max_workers=2, thread_name_prefix="ambfpp-render-setup"))
-            fut = _FUTURES[key] = _POOL[0].submit(fn, *args)
+                _SETUP_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="ambfpp-render-setup")
+            fut = _FUTURES[key] = _SETUP_POOL.submit(fn, *args)
         return fut
+
+
+def forget_setup() -> None:
+    """Drop the camera plans and levels of detail this process keeps (:func:`_once`), so the
+    next render prepares them again (levels are then read from :func:`lod_store`)."""
+    with _FUTURES_LOCK:
+        _FUTURES.clear()
 
 #: pixels added around the rectangle of each object's projected convex hull before it is rendered
 ROI_MARGIN_PX = 2
