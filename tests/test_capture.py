@@ -215,6 +215,39 @@ def test_a_stream_delivered_late_in_bursts_is_judged_by_its_stamps(tmp_path):
     assert np.linalg.norm(pairs.dst - rig.touch_dst, axis=1).max() < 5 * rig.noise_m
 
 
+def test_a_press_that_arrives_before_the_last_hold_is_measured_restarts_nothing(tmp_path):
+    """The tracker's messages held back and sent in a burst every 150 ms, longer than a whole touch
+    (20 ms move + 60 ms hold): a press often arrives before the tracker's samples of the previous hold. Judged on stamps, the earlier press
+    is still captured on them (not restarted by the later one), and every touch is a pair."""
+    rig = rigs.make_rig(seed=6, n_groups=3)
+    events = [(np.ceil(t / 0.15) * 0.15 if name == "tracker" else t, name, (p, q, True, t))  # a burst every 150 ms
+              for name, s in (("haptic", rig.haptic), ("tracker", rig.tracker)) for t, p, q in zip(s.times, s.p, s.q)]
+    events += [(t, "button", (bool(b), t)) for t, b in zip(rig.button_times, rig.button_pressed)]
+    events.sort(key=lambda e: e[0])
+    settings = CaptureSettings(n_samples=3, window_s=0.03, still_m=5e-4, stale_s=1.0, tip_offsets={"tracker": rig.tip})
+    run = CaptureRun(settings, tmp_path / "late.csv", display=CaptureDisplay(quiet(), tty=False))
+    state = {}
+    for t, name, payload in events:
+        feed(run, t, name, payload, state=state)
+    s = run.session
+    assert (s.n_pairs, s.n_restarted, s.n_dropped, s.n_refused) == (18, 0, 0, 0)
+    assert np.linalg.norm(s.pairs().src - rig.touch_src, axis=1).max() < 5 * rig.noise_m
+    assert np.linalg.norm(s.pairs().dst - rig.touch_dst, axis=1).max() < 5 * rig.noise_m
+
+
+def test_a_second_press_while_moving_restarts_the_first():
+    s = CaptureSession(CaptureSettings(n_samples=2, window_s=0.02, still_m=1e-4))
+    for t in np.arange(0, 0.1, 0.005):                       # moving the whole time
+        if t == 0.05:
+            assert s.trigger(t)[-1].kind == "trigger"
+        s.pose("haptic", t, [t, 0, 0], [0, 0, 0, 1])
+        s.pose("tracker", t, [0, t, 0], [0, 0, 0, 1])
+    assert s.trigger(0.1) == []                              # not decided until a sample after 0.1 arrives
+    ev = feed_still(s, 0.1, 0.2, [0.1, 0, 0], [0, 0.1, 0])
+    assert [e.kind for e in ev] == ["trigger", "pair"] and ev[0].text.startswith("trigger: restarted, hold still")
+    assert s.n_restarted == 1 and s.n_pairs == 1 and np.allclose(s.src[0], [0.1, 0, 0])
+
+
 def test_bad_settings_are_named():
     with pytest.raises(RegistrationError, match="still_m must be a length > 0"):
         CaptureSession(CaptureSettings(still_m=0.0))

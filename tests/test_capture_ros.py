@@ -66,8 +66,10 @@ class Capture:
 
 
 def play(env, bag):
-    """rosbag play (after 1 s for the capture to connect); returns the process."""
-    return subprocess.Popen([ROSBAG, "play", "-q", "-d", "1", str(bag)], env=env, cwd=REPO,
+    """rosbag play, once every topic of the bag has a connected subscriber (a loaded machine can take
+    over a second to connect one; a capture that misses the first touch's tracker poses restarts
+    its trigger and loses a pair); returns the process."""
+    return subprocess.Popen([ROSBAG, "play", "-q", "--wait-for-subscribers", "-d", "0.2", str(bag)], env=env, cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

@@ -338,7 +338,9 @@ class CaptureSession:
     stream. Otherwise it waits until both streams have been still since the trigger (see
     :class:`CaptureSettings`) over one stretch of measurement time (stamps, so a stream delivered
     late is judged on what it measured), then averages the last ``n_samples`` tip positions of each and
-    appends a pair: source = haptic, destination = tracker. Groups are labelled g01, g02, …
+    appends a pair: source = haptic, destination = tracker. A press while one waits restarts it from
+    the new press's time — decided on stamps too: the waiting one is still captured on samples
+    measured before the new press that arrive after it. Groups are labelled g01, g02, …
     ``on_pair(session)`` (optional) runs after each pair (e.g. to write the CSV).
     ``names``: stream → what messages call it (e.g. the topic).
     """
@@ -351,7 +353,8 @@ class CaptureSession:
         self.on_pair = on_pair
         self.src, self.dst, self.groups, self.times = [], [], [], []
         self.group_number, self.in_group = 1, 0
-        self.pending = None
+        self.pending = None                   # the press being judged (node time), and those after it
+        self.queued = []
         self._tried = -np.inf                 # the last tracker stamp judged for the pending trigger
         self.stale = set()
         self.fit = None
@@ -414,12 +417,25 @@ class CaptureSession:
             self.n_refused += 1
             return events + [CaptureEvent("refused", t, "capture refused: " + "; ".join(
                 self._stale_text(s, t) for s in missing) + "; waiting for it to come back")]
-        restarted = self.pending is not None
-        self.n_restarted += restarted
-        self.pending = t if when is None else min(t, when)
-        self._tried = -np.inf
-        return events + [CaptureEvent("trigger", t, f"trigger: {'restarted, ' if restarted else ''}hold still "
-                                                    f"({self.group}, point {self.in_group + 1}/{self.settings.group_size})")]
+        when = t if when is None else min(t, when)
+        if self.pending is None:
+            return events + self._start(t, when)
+        self.queued.append(max(when, self.queued[-1] if self.queued else self.pending))
+        return events + self._try_capture(t)
+
+    def _start(self, t, when, restarted=False):
+        """Judge the press at node time ``when`` from now on."""
+        self.pending, self._tried = when, -np.inf
+        return [CaptureEvent("trigger", t, f"trigger: {'restarted, ' if restarted else ''}hold still "
+                                           f"({self.group}, point {self.in_group + 1}/{self.settings.group_size})")]
+
+    def _next(self, t, restarted=False):
+        """The pending press is over (captured, dropped or restarted): the next queued one, if any."""
+        self.pending = None
+        if not self.queued or self.done:
+            self.queued = []
+            return []
+        return self._start(t, self.queued.pop(0), restarted)
 
     def new_group(self, t):
         self.now = t
@@ -432,11 +448,11 @@ class CaptureSession:
         self.now = t
         events = self._check_stale(t)
         if self.pending is not None and t - self.pending > self.settings.max_wait_s:
-            self.pending = None
             self.n_dropped += 1
             events.append(CaptureEvent("dropped", t, f"trigger dropped: the streams were not still within "
                                                      f"{self.settings.max_wait_s:g} s (spread limit "
                                                      f"{self.settings.still_m * 1e3:g} mm); press again"))
+            events += self._next(t)
         return events
 
     # ------------------------------------------------------------------ internals
@@ -455,7 +471,8 @@ class CaptureSession:
                 self.stale.add(s)
                 events.append(CaptureEvent("stale", t, self._stale_text(s, t)))
         if self.pending is not None and self.stale:
-            self.pending = None
+            self.n_restarted += len(self.queued)    # each press but the last was restarted by the next
+            self.pending, self.queued = None, []
             self.n_refused += 1
             events.append(CaptureEvent("refused", t, "capture refused: " + "; ".join(
                 self._stale_text(s, t) for s in sorted(self.stale)) + "; press again when it is back"))
@@ -469,22 +486,26 @@ class CaptureSession:
         arrives late is judged on what it measured then, and a bag of what arrived replays it)."""
         cfg = self.settings
         ref, other = self.streams["tracker"], self.streams["haptic"]
+        events = []
         while True:
             first = int(np.searchsorted(ref.s[:ref.n], self._tried, side="right"))
             first = max(first, int(np.searchsorted(ref.s[:ref.n], self.pending + cfg.window_s - ref.clock.offset,
                                                    side="left")))
             if first >= ref.n:
-                return []
+                return events
             t_end = ref.s[first] + ref.clock.offset
+            if self.queued and t_end >= self.queued[0]:
+                self.n_restarted += 1              # not still before the next press: judge that one
+                events += self._next(t, restarted=True)
+                continue
             if other.latest < t_end:
-                return []                          # wait for the haptic samples up to t_end
+                return events                      # wait for the haptic samples up to t_end
             self._tried = ref.s[first]
             windows = {"tracker": ref.window(t_end, self.pending, cfg.window_s, cfg.n_samples, end=first + 1),
                        "haptic": other.window(t_end, self.pending, cfg.window_s, cfg.n_samples)}
             if all(sl is not None and position_spread(self.streams[k].p[sl]) <= cfg.still_m for k, sl in windows.items()):
                 break
         point = {k: self.streams[k].p[sl.stop - cfg.n_samples:sl.stop].mean(axis=0) for k, sl in windows.items()}
-        self.pending = None
         self.src.append(point["haptic"])
         self.dst.append(point["tracker"])
         self.groups.append(self.group)
@@ -498,10 +519,11 @@ class CaptureSession:
         if self.on_pair is not None:
             self.on_pair(self)
         text = f"pair {self.n_pairs} ({label}) captured" + (f"; {self.fit_text()}" if self.fit else "")
-        events = [CaptureEvent("pair", t, text, pair_index=self.n_pairs - 1)]
+        events.append(CaptureEvent("pair", t, text, pair_index=self.n_pairs - 1))
         if self.done:
             events.append(CaptureEvent("done", t, f"{self.n_pairs} pairs captured (--count reached)"))
-        return events
+        events += self._next(t)
+        return events + (self._try_capture(t) if self.pending is not None else [])
 
     def _refit(self):
         self.fit = self.fit_error = None
