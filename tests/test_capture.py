@@ -191,48 +191,55 @@ def test_enter_and_keys_drive_a_run(tmp_path):
     assert run.stopped
 
 
-def test_a_stream_delivered_late_in_bursts_is_judged_by_its_stamps(tmp_path):
-    """The tracker's messages arrive up to 150 ms late, in bursts (ROS 1 on a loaded machine): more
-    than the 50 ms move plus the 30 ms window, so by arrival time the tracker would still look
-    still at the previous touch and pair it with this one's haptic point; judged on the header
-    stamps every pair holds the same touch on both sides."""
-    rig = rigs.make_rig(seed=5, n_groups=3, move_s=0.05, hold_s=0.2)
-    events = []
-    for name, s in (("haptic", rig.haptic), ("tracker", rig.tracker)):
-        late = 0.15 * ((s.times * 3) % 1) if name == "tracker" else 0 * s.times      # saw tooth: bursts every 1/3 s
-        events += [(t + d, name, (p, q, True, t)) for t, d, p, q in zip(s.times, late, s.p, s.q)]
-    events += [(t, "button", (bool(b), t)) for t, b in zip(rig.button_times, rig.button_pressed)]
-    events.sort(key=lambda e: e[0])
-    settings = CaptureSettings(n_samples=3, window_s=0.03, still_m=5e-4, stale_s=1.0,
-                               tip_offsets={"tracker": rig.tip})
-    run = CaptureRun(settings, tmp_path / "late.csv", display=CaptureDisplay(quiet(), tty=False))
-    state = {}
-    for t, name, payload in events:
-        feed(run, t, name, payload, state=state)
-    pairs = run.session.pairs()
-    assert len(pairs) == 18
-    assert np.linalg.norm(pairs.src - rig.touch_src, axis=1).max() < 5 * rig.noise_m
-    assert np.linalg.norm(pairs.dst - rig.touch_dst, axis=1).max() < 5 * rig.noise_m
-
-
-def test_a_press_that_arrives_before_the_last_hold_is_measured_restarts_nothing(tmp_path):
-    """The tracker's messages held back and sent in a burst every 150 ms, longer than a whole touch
-    (20 ms move + 60 ms hold): a press often arrives before the tracker's samples of the previous hold. Judged on stamps, the earlier press
-    is still captured on them (not restarted by the later one), and every touch is a pair."""
-    rig = rigs.make_rig(seed=6, n_groups=3)
-    events = [(np.ceil(t / 0.15) * 0.15 if name == "tracker" else t, name, (p, q, True, t))  # a burst every 150 ms
+def run_rig_delivered(tmp_path, rig, tracker_arrival=None, button_delay=0.0, button_clock=0.0):
+    """Feed a rig to a CaptureRun in arrival order: the tracker's messages at ``tracker_arrival(stamp)``
+    (default: on time), the button's ``button_delay`` s late, its stamps ``button_clock`` s off the
+    poses' clock. Returns the session."""
+    arrive = {"haptic": lambda t: t, "tracker": tracker_arrival or (lambda t: t)}
+    events = [(arrive[name](t), name, (p, q, True, t))
               for name, s in (("haptic", rig.haptic), ("tracker", rig.tracker)) for t, p, q in zip(s.times, s.p, s.q)]
-    events += [(t, "button", (bool(b), t)) for t, b in zip(rig.button_times, rig.button_pressed)]
+    events += [(t + button_delay, "button", (bool(b), t + button_clock))
+               for t, b in zip(rig.button_times, rig.button_pressed)]
     events.sort(key=lambda e: e[0])
     settings = CaptureSettings(n_samples=3, window_s=0.03, still_m=5e-4, stale_s=1.0, tip_offsets={"tracker": rig.tip})
     run = CaptureRun(settings, tmp_path / "late.csv", display=CaptureDisplay(quiet(), tty=False))
     state = {}
     for t, name, payload in events:
         feed(run, t, name, payload, state=state)
-    s = run.session
-    assert (s.n_pairs, s.n_restarted, s.n_dropped, s.n_refused) == (18, 0, 0, 0)
+    return run.session
+
+
+def assert_every_touch_is_a_pair(s, rig):
+    assert (s.n_pairs, s.n_restarted, s.n_dropped, s.n_refused) == (len(rig.touch_src), 0, 0, 0)
     assert np.linalg.norm(s.pairs().src - rig.touch_src, axis=1).max() < 5 * rig.noise_m
     assert np.linalg.norm(s.pairs().dst - rig.touch_dst, axis=1).max() < 5 * rig.noise_m
+
+
+def test_a_stream_delivered_late_in_bursts_is_judged_by_its_stamps(tmp_path):
+    """The tracker's messages arrive up to 150 ms late, in bursts (ROS 1 on a loaded machine): more
+    than the 50 ms move plus the 30 ms window, so by arrival time the tracker would still look
+    still at the previous touch and pair it with this one's haptic point; judged on the header
+    stamps every pair holds the same touch on both sides."""
+    rig = rigs.make_rig(seed=5, n_groups=3, move_s=0.05, hold_s=0.2)
+    assert_every_touch_is_a_pair(run_rig_delivered(tmp_path, rig, lambda t: t + 0.15 * ((t * 3) % 1)), rig)
+
+
+def test_a_press_that_arrives_before_the_last_hold_is_measured_restarts_nothing(tmp_path):
+    """The tracker's messages held back and sent in a burst every 150 ms, longer than a whole touch
+    (20 ms move + 60 ms hold): a press often arrives before the tracker's samples of the previous hold.
+    Judged on stamps, the earlier press is still captured on them (not restarted by the later one),
+    and every touch is a pair."""
+    rig = rigs.make_rig(seed=6, n_groups=3)
+    assert_every_touch_is_a_pair(run_rig_delivered(tmp_path, rig, lambda t: np.ceil(t / 0.15) * 0.15), rig)
+
+
+@pytest.mark.parametrize("delay, clock", [(0.03, 0.0), (0.0, 5.0)])
+def test_a_press_is_timed_by_its_stamp_from_the_first_one_on(tmp_path, delay, clock):
+    """Every press 30 ms late, on a 60 ms hold that a 30 ms window must fit after the press: on the
+    poses' clock its stamp maps through the haptic's offset (the button's own, from a message a
+    press, would put each press at its arrival and miss every hold); on a clock 5 s off, its own."""
+    rig = rigs.make_rig(seed=7, n_groups=2)
+    assert_every_touch_is_a_pair(run_rig_delivered(tmp_path, rig, button_delay=delay, button_clock=clock), rig)
 
 
 def test_a_second_press_while_moving_restarts_the_first():

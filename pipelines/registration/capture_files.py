@@ -23,6 +23,9 @@ from ..errors import FileFormatError, RegistrationError
 from ..io import read_transform_yaml, write_point_pairs, write_transform_yaml
 from .capture import CaptureEvent, CaptureSession, CaptureSettings, ClockOffset
 
+#: a button offset at most this much (s) above the haptic stream's is taken for the same clock
+SAME_CLOCK_S = 0.05
+
 #: message types a capture reads (rosbags names)
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 TRIGGER_TYPES = ("sensor_msgs/msg/Joy", "std_msgs/msg/Bool")
@@ -127,13 +130,20 @@ class CaptureRun:
 
     def button(self, t, pressed, stamp=None):
         """The button's state at arrival t; ``stamp``: its header stamp (Joy), mapped onto the node's
-        clock like the poses' (the press time), or None (Bool: the arrival time)."""
+        clock like the poses' (the press time), or None (Bool: the arrival time). A button sends a
+        message a press, too few for its own least latency, so where its offset lies within
+        :data:`SAME_CLOCK_S` above the haptic stream's (the same clock, the press delivered later)
+        the haptic's offset maps it."""
         if stamp:
             self._button_clock.add(t, stamp)
         rising = pressed and not self._pressed
         self._pressed = bool(pressed)
         if rising:
-            when = stamp + self._button_clock.offset if stamp else None
+            when = None
+            if stamp:
+                own, haptic = self._button_clock.offset, self.session.streams["haptic"].clock.offset
+                same = haptic is not None and -1e-3 <= own - haptic <= SAME_CLOCK_S
+                when = stamp + (haptic if same else own)
             self._show(self.session.trigger(t, when), t)
 
     def enter(self, t):
