@@ -18,7 +18,7 @@ pytest.importorskip("rosbags")
 pytest.importorskip("pyrender")
 pytest.importorskip("trimesh")
 
-SEQUENCES = ("calibration", "handeye", "pivot_pointer", "pivot_drill", "digitization", "drilling")
+SEQUENCES = ("calibration", "handeye", "pivot_pointer", "pivot_drill", "digitization", "drilling", "surface")
 TOOLS = ("Pointer", "Drill", "Phantom", "Microscope")
 
 
@@ -67,7 +67,8 @@ def test_generation_is_deterministic(mss, session, tmp_path, capsys):
                 "cad/drill_marker_to_mesh.yaml", "cad/drill_keypoints.yaml", "cad/phantom_landmarks.csv",
                 *(f"{s}.bag" for s in SEQUENCES), "calibration/frames.csv", "drilling/right/000000.png",
                 "digitization/landmarks.csv", "digitization/surface.csv",
-                "ground_truth/drilling_left_drill.tum", "ground_truth/drilling_tracker_Drill.tum"):
+                "ground_truth/drilling_left_drill.tum", "ground_truth/drilling_tracker_Drill.tum",
+                "surface/left/000001.png", "surface/Microscope.tum", "ground_truth/surface_depth_left.npy"):
         assert (out / rel).is_file(), rel
     # another seed changes the data
     assert mss.generator_hash(8) != mss.generator_hash(7)
@@ -440,3 +441,38 @@ def test_the_cache_folder_follows_the_environment(mss, tmp_path, monkeypatch):
     monkeypatch.setattr(mss, "_ROOT", tmp_path / "site-packages")    # an installed package
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert mss.cache_root() == tmp_path / "xdg" / "ambfpp"
+
+
+def test_the_surface_view_depth_lies_on_the_phantom_and_matches_the_images(session):
+    """Every phantom pixel of the still view's depth, back-projected through the true (distorted)
+    left camera, lies on the phantom mesh at T_left_phantom; the right camera's depth agrees through
+    T_left_right; render_stereo_view at 250 mm gives the same depth; the images differ by noise only."""
+    import open3d as o3d
+    from pipelines.io import read_camera_yaml
+    from pipelines.registration.phantom import load_mesh
+    from pipelines.samples.surface_view import render_stereo_view
+    out, gt = session
+    seq = gt["sequences"]["surface"]
+    assert seq["frames"]["count"] == 2 and len(list((out / "surface" / "left").glob("*.png"))) == 2
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(load_mesh(out / "meshes" / "phantom.stl", units="mm")))
+    for cam in ("left", "right"):
+        z = np.load(out / seq[f"depth_{cam}"])
+        mask = cv2.imread(str(out / seq[f"phantom_mask_{cam}"]), cv2.IMREAD_GRAYSCALE) > 0
+        assert 0.2 < mask.mean() < 0.6 and np.all(z[mask] > 0.2)
+        m = read_camera_yaml(out / "ground_truth" / f"{cam}.yaml")
+        v, u = np.nonzero(mask)
+        pick = np.random.default_rng(0).choice(len(u), 3000, replace=False)
+        uv = np.column_stack([u[pick], v[pick]]).astype(np.float64)
+        xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), m.K, m.dist).reshape(-1, 2)
+        zz = z[v[pick], u[pick]].astype(np.float64)
+        P_cam = np.column_stack([xy * zz[:, None], zz])
+        P_mesh = g.transform_points(g.invert_transform(np.array(seq[f"T_{cam}_phantom"])), P_cam)
+        d = scene.compute_distance(o3d.core.Tensor(P_mesh.astype(np.float32))).numpy()
+        assert np.median(d) < 2e-5 and np.percentile(d, 99) < 1e-4       # float32 depth at 0.25 m: ~15 nm steps
+    T_lr = np.array(gt["T_left_right"])
+    assert np.allclose(np.array(seq["T_left_phantom"]), T_lr @ np.array(seq["T_right_phantom"]), atol=1e-12)
+    view = render_stereo_view(0.25, noise=False)
+    assert np.array_equal(view.depth_left, np.load(out / seq["depth_left"]))
+    img = cv2.imread(str(out / "surface" / "left" / "000000.png")).astype(np.float64)
+    assert np.abs(img - view.left[0]).mean() < 1.5                         # σ = 1 grey-level noise

@@ -58,15 +58,17 @@ SEQUENCE_SPACING_NS = 120 * NS
 FIRST_FRAME_NS = 300_000_000
 TAIL_NS = 300_000_000
 STATION_PERIOD_NS = NS
-SEQUENCES = ("calibration", "handeye", "pivot_pointer", "pivot_drill", "digitization", "drilling")
+SEQUENCES = ("calibration", "handeye", "pivot_pointer", "pivot_drill", "digitization", "drilling", "surface")
 TOOLS = ("Pointer", "Drill", "Phantom", "Microscope")
 CAMERA_NAMES = ("left", "right")
 #: frames / seconds per sequence: full session and the quick one of the tests
 #: (digitization_s: the surface tracing, after the landmark touches of scene.digitization_plan)
 SIZES = {False: {"calibration_stations": 45, "handeye_frames": 150, "drilling_frames": 60, "pivot_s": 8.0,
-                 "digitization_s": 7.0},
+                 "digitization_s": 7.0, "surface_frames": 4},
          True: {"calibration_stations": 4, "handeye_frames": 8, "drilling_frames": 6, "pivot_s": 3.0,
-                "digitization_s": 3.2}}
+                "digitization_s": 3.2, "surface_frames": 2}}
+#: the still surface view: one frame every 0.2 s (independent image noise, nothing moves)
+SURFACE_PERIOD_NS = 200_000_000
 #: hidden intervals (40–150 ms) planned per moving tool
 HIDDEN_INTERVALS = {"handeye": 2, "pivot_pointer": 2, "pivot_drill": 2, "digitization": 3, "drilling": 3}
 #: calibration stations: board tilt range (degrees) and distance (m); tilts of 15–50° pin down the
@@ -231,6 +233,8 @@ def _plans(s):
     span = _span_for_frames(starts["drilling"], f)
     add("drilling", f, span,
         Drill=("moving", lambda u: W @ sc.drilling_drill(u, s.grid, span) @ sc.T_DRILL_DRILLMARKER))
+    f = _frame_stamps(starts["surface"], z["surface_frames"], SURFACE_PERIOD_NS)
+    add("surface", f, _span_for_frames(starts["surface"], f))
     return plans
 
 
@@ -396,12 +400,50 @@ def _drilling_renderer(s):
     return s.renderer
 
 
-def _drilling_frames(s, plan, bag, bar):
-    sc = s.scene
-    renderer = _drilling_renderer(s)
+def _working_views(sc):
+    """({camera: T_cam_world}, {camera: T_cam_head}) with the microscope at its working pose."""
     T_cam_world = {cam.name: g.invert_transform(sc.T_WORLD_HEAD_WORK @ T)
                    for cam, T in ((sc.LEFT, sc.T_HEAD_LEFT), (sc.RIGHT, sc.T_HEAD_RIGHT))}
     T_cam_head = {"left": g.invert_transform(sc.T_HEAD_LEFT), "right": g.invert_transform(sc.T_HEAD_RIGHT)}
+    return T_cam_world, T_cam_head
+
+
+def npy_bytes(a):
+    """The bytes of ``a`` as a .npy file."""
+    import io
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
+
+
+def _surface_frames(s, plan, bag, bar):
+    """The still stereo view of the phantom (the drill put away): the frames as recorded (each
+    with its own image noise) and, per camera, the noise-free z-depth and the phantom's mask."""
+    sc, im = s.scene, s.imaging
+    renderer = _drilling_renderer(s)
+    T_cam_world, T_cam_head = _working_views(sc)
+    T_cam_phantom = {n: T_cam_world[n] @ sc.T_WORLD_PHANTOM for n in CAMERA_NAMES}
+    still = {n: renderer.render_static(n, T_cam_phantom[n], T_cam_world[n], T_cam_head[n]) for n in CAMERA_NAMES}
+    truth = _record_frames(s, plan, bag, lambda k, u: {f"{n}_phantom": np.stack([T_cam_phantom[n]] * 2)
+                                                       for n in CAMERA_NAMES},
+                           lambda cam, poses: still[cam.name][0], bar)
+    files = {}
+    for n, (_, z, mask) in still.items():
+        files[f"depth_{n}"] = f"ground_truth/surface_depth_{n}.npy"
+        files[f"phantom_mask_{n}"] = f"ground_truth/surface_phantom_mask_{n}.png"
+        atomic_write(s.out / files[f"depth_{n}"], npy_bytes(z))
+        atomic_write(s.out / files[f"phantom_mask_{n}"], im.encode_png(mask.astype(np.uint8) * 255))
+    return {"frames": _frames_entry(s, plan, truth), **files, "T_left_phantom": T_cam_phantom["left"],
+            "T_right_phantom": T_cam_phantom["right"],
+            "note": "microscope and phantom still at the working pose, the drill put away: a stereo view of the "
+                    "textured phantom for surface reconstruction; depth = z in the camera's OpenCV frame (m, float32, "
+                    "the distorted image's pixel grid), mask = where the phantom is the nearest surface"}
+
+
+def _drilling_frames(s, plan, bag, bar):
+    sc = s.scene
+    renderer = _drilling_renderer(s)
+    T_cam_world, T_cam_head = _working_views(sc)
 
     def poses_at(k, u):
         T_world_drill = sc.drilling_drill(u, s.grid, plan.span_s)
@@ -516,6 +558,8 @@ def _run_sequence(s, plan):
                 entry.update(_handeye_frames(s, plan, bag, bar))
             elif plan.name == "drilling":
                 entry.update(_drilling_frames(s, plan, bag, bar))
+            elif plan.name == "surface":
+                entry.update(_surface_frames(s, plan, bag, bar))
             elif plan.name.startswith("pivot"):
                 entry.update(_pivot_truth(s, plan))
             else:

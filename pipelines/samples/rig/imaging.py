@@ -211,9 +211,12 @@ class DrillingRenderer:
         return {"intrinsics": (fx, fy, cx, cy), "size": size,
                 "map_x": (fx * x + cx).astype(np.float32), "map_y": (fy * y + cy).astype(np.float32)}
 
-    def render_field(self, cam_name, parity, T_cam_phantom, T_cam_drill, T_cam_world, T_cam_head, only=None):
+    def render_field(self, cam_name, parity, T_cam_phantom, T_cam_drill, T_cam_world, T_cam_head, only=None,
+                     depth=False):
         """One field (H/2, W, 3) float32 BGR (0–255) of the scene at the given poses (m);
-        ``only`` (a set of 'phantom', 'drill', 'drape') draws just those objects (for checks)."""
+        ``only`` (a set of 'phantom', 'drill', 'drape') draws just those objects (for checks).
+        ``depth``: also return the field's z-depth (H/2, W) float32 m in the camera's OpenCV frame
+        (0 where nothing is drawn), resampled by nearest neighbour so no depth mixes two surfaces."""
         import cv2
         view = self.views[cam_name, parity]
         fx, fy, cx, cy = view["intrinsics"]
@@ -229,9 +232,27 @@ class DrillingRenderer:
         side = T_cam_world.copy()
         side[:3, :3] = T_cam_world[:3, :3] @ _side_light_rotation()
         self.scene.set_pose(self.side, side)
-        rgb, _ = self.renderer.render(self.scene)
+        rgb, z = self.renderer.render(self.scene)
         src = np.ascontiguousarray(rgb[:, :, ::-1], dtype=np.float32)
-        return cv2.remap(src, view["map_x"], view["map_y"], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        field = cv2.remap(src, view["map_x"], view["map_y"], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if not depth:
+            return field
+        return field, cv2.remap(np.ascontiguousarray(z, dtype=np.float32), view["map_x"], view["map_y"],
+                                cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+
+    def render_static(self, cam_name, T_cam_phantom, T_cam_world, T_cam_head):
+        """A frame of a still scene without the drill (both fields at one pose): (BGR (H, W, 3)
+        float32, z-depth (H, W) float32 m, phantom mask (H, W) bool — where the phantom is the
+        nearest surface)."""
+        away = np.eye(4)
+        away[2, 3] = -10.0                                  # behind the camera, never drawn
+        fields = [self.render_field(cam_name, p, T_cam_phantom, away, T_cam_world, T_cam_head,
+                                    only={"phantom", "drape"}, depth=True) for p in (0, 1)]
+        phantom = [self.render_field(cam_name, p, T_cam_phantom, away, T_cam_world, T_cam_head, only={"phantom"},
+                                     depth=True)[1] for p in (0, 1)]
+        z = weave(fields[0][1], fields[1][1])
+        zp = weave(*phantom)
+        return weave(fields[0][0], fields[1][0]), z, (zp > 0) & (np.abs(zp - z) < 1e-5)
 
     def close(self):
         self.renderer.delete()
