@@ -67,6 +67,9 @@ bench: setup
 	$(PY) bench/plugin_latency.py
 	$(PY) bench/replay_load.py
 	$(PY) bench/capture.py
+	$(PY) bench/stereo_surface.py
+	$(PY) bench/surface_registration.py
+	MPLBACKEND=Agg $(PY) bench/refine.py
 	MPLBACKEND=Agg $(PY) bench/demo.py
 
 # The VNC-in-a-browser test (tests/test_desktop.py): docker/entrypoint.sh --desktop-only on a

@@ -78,7 +78,7 @@ _coordinate = _bounded(-1e4, 1e4, low_open=False)
 
 #: argument dests that name what a command writes (files or folders), with their flag for messages
 OUTPUT_DESTS = {"output": "-o/--output", "z_output": "--z-output", "index": "--index", "plot": "--plot",
-                "out": "--out"}
+                "out": "--out", "depth_output": "--depth", "preview_output": "--preview"}
 
 
 def _paths(value):
@@ -139,6 +139,35 @@ def _register_phantom(args):
     print(f"wrote {args.output}")
 
 
+def _register_stereo_surface(args):
+    from .camera.stereo_surface import StereoSurfaceOptions
+    from .camera.stereo_surface_files import stereo_surface_files
+    if (args.min_depth_mm is None) != (args.max_depth_mm is None):
+        raise AmbfppError("--min-depth-mm and --max-depth-mm go together (or leave both out for a coarse pass)")
+    if args.min_depth_mm is not None and not args.min_depth_mm < args.max_depth_mm:
+        raise AmbfppError(f"--min-depth-mm {args.min_depth_mm:g} must be below --max-depth-mm {args.max_depth_mm:g}")
+    opts = StereoSurfaceOptions(
+        min_depth_m=None if args.min_depth_mm is None else args.min_depth_mm * 1e-3,
+        max_depth_m=None if args.max_depth_mm is None else args.max_depth_mm * 1e-3, block_size=args.block_size,
+        mode=args.mode, roi=args.roi, combine=args.combine, refine=not args.no_refine,
+        lr_max_diff_px=None if args.no_lr_check else args.lr_max_diff_px)
+    run = stereo_surface_files(args.left, args.right, args.stereo, args.camera_left, args.camera_right, args.output,
+                               options=opts, depth_path=args.depth_output, preview_path=args.preview_output,
+                               progress=not args.no_progress)
+    print(run.summary())
+
+
+def _register_surface(args):
+    from .registration.surface import register_surface_files
+    res = register_surface_files(args.cloud, args.mesh, args.output, mesh_units=args.mesh_units, init_path=args.init,
+                                 landmarks_path=args.landmarks, cloud_units=args.cloud_units, parent=args.parent,
+                                 child=args.child, voxel_m=args.voxel_mm * 1e-3, min_overlap=args.min_overlap,
+                                 inlier_threshold=args.inlier_threshold_mm * 1e-3, n_starts=args.n_starts,
+                                 max_points=args.max_points, seed=args.seed)
+    print(res.summary())
+    print(f"wrote {args.output}")
+
+
 def _register_digitize(args):
     from .registration.digitize import digitize_files
     res = digitize_files(args.pointer, args.tip, args.output, reference_tum=args.reference, max_dt=args.max_dt_ms * 1e-3,
@@ -183,6 +212,17 @@ def _calibrate_hand_eye(args):
                                    invert_hand=args.invert_hand, frames=(args.parent, args.child),
                                    z_frames=(args.z_parent, args.z_child), seed=args.seed, loss=args.loss,
                                    measured=args.measured, compare=args.compare)
+    print(run.summary())
+
+
+def _calibrate_hand_eye_from_phantom(args):
+    from .calibration.hand_eye_phantom_files import hand_eye_from_phantom_files
+    run = hand_eye_from_phantom_files(args.rig, args.surface, args.output, phantom_yaml=args.phantom,
+                                      phantom_marker_tum=args.phantom_marker, registration_yaml=args.registration,
+                                      window=args.window, hand_eye_yaml=args.hand_eye, parent=args.parent,
+                                      child=args.child, max_spread_m=args.max_spread_mm * 1e-3,
+                                      max_spread_rad=math.radians(args.max_spread_deg), n_samples=args.samples,
+                                      seed=args.seed)
     print(run.summary())
 
 
@@ -286,6 +326,15 @@ def _render(args):
     summary = render_to_folder(args.session, args.out, backend=args.backend, camera_key=args.camera,
                                overlays=args.overlays, lod_tolerance_px=args.lod_tolerance)
     print("\n".join(summary.lines()))
+
+
+def _refine(args):
+    from .refine.refine_files import refine_session
+    res = refine_session(args.session, args.out, objects=args.objects, prior_sigma_mm=args.prior_sigma_mm,
+                         prior_sigma_deg=args.prior_sigma_deg, chain=args.chain, smoothing=args.smooth,
+                         stereo=args.stereo, progress=not args.no_progress)
+    print("\n".join(res.lines()))
+    print(f"wrote {res.session_yaml} and {res.out_dir / 'report.md'}")
 
 
 def _package(args):
@@ -394,6 +443,60 @@ def build_parser():
     ph.add_argument("-o", "--output", required=True, help="transform YAML T_tracker_phantom to write")
     ph.set_defaults(func=_register_phantom)
 
+    su = rsub.add_parser("surface", help="a camera-frame point cloud (PLY, PCD, NPY) to a phantom mesh: T_cam_phantom "
+                         "with its covariance")
+    su.add_argument("cloud", help="point cloud in the camera frame (.ply, .pcd or .npy), e.g. from 'register "
+                    "stereo-surface' or another tool")
+    su.add_argument("mesh", help="phantom mesh (STL, PLY, OBJ, OFF)")
+    su.add_argument("--mesh-units", choices=["m", "mm"], default="m", help="units of the mesh file (default m)")
+    su.add_argument("--cloud-units", choices=["m", "mm"], default=None,
+                    help="units of the cloud (default: the PLY's 'comment units', else m)")
+    start = su.add_mutually_exclusive_group()
+    start.add_argument("--init", help="transform YAML: a guess of T_cam_phantom (default: multi-start search)")
+    start.add_argument("--landmarks", help="paired-point CSV: src = mesh, dst = camera frame (a start)")
+    su.add_argument("--voxel-mm", type=_bounded(0, 100), default=1.0,
+                    help="downsampling voxel, about the stereo matcher's block on the surface (default 1 mm)")
+    su.add_argument("--max-points", type=_int_in(30, 10 ** 7), default=20000,
+                    help="most points kept after downsampling (default 20000)")
+    su.add_argument("--min-overlap", type=_bounded(0, 1), default=0.3,
+                    help="least share of the points that must lie on the mesh (default 0.3)")
+    su.add_argument("--inlier-threshold-mm", type=_positive, default=1.0, help="inlier distance (default 1 mm)")
+    su.add_argument("--n-starts", type=_int_in(1, 10000), default=32, help="rotations tried without --init or "
+                    "--landmarks (default 32)")
+    su.add_argument("--seed", type=_seed, default=0, help="seed of the point caps (default 0)")
+    su.add_argument("--parent", type=_plain_name, default="left", help="camera frame name written (default left)")
+    su.add_argument("--child", type=_plain_name, default="phantom", help="mesh frame name written (default phantom)")
+    su.add_argument("-o", "--output", required=True, help="transform YAML T_cam_phantom to write")
+    su.set_defaults(func=_register_surface)
+
+    from .camera.stereo_surface import COMBINE, MODES
+    ss = rsub.add_parser("stereo-surface", help="stereo images to a point cloud (left camera frame) by SGBM with a "
+                         "left-right check and sub-pixel refinement")
+    ss.add_argument("left", help="left image, folder of images or frames CSV (several frames: one static scene)")
+    ss.add_argument("right", help="right image(s), as LEFT and as many")
+    ss.add_argument("--stereo", required=True, help="stereo YAML of 'calibrate stereo' (R, T, R1, R2, P1, P2, Q)")
+    ss.add_argument("--camera-left", required=True, help="ROS camera YAML of the left camera")
+    ss.add_argument("--camera-right", required=True, help="ROS camera YAML of the right camera")
+    ss.add_argument("--roi", type=_int_in(0, 100_000), nargs=4, metavar=("X0", "Y0", "X1", "Y1"),
+                    help="pixels of the original left image to reconstruct, x0 <= u < x1, y0 <= v < y1 (default all)")
+    ss.add_argument("--min-depth-mm", type=_positive, help="nearest depth searched, mm (with --max-depth-mm; default: "
+                    "a coarse pass finds the range)")
+    ss.add_argument("--max-depth-mm", type=_positive, help="farthest depth searched, mm")
+    ss.add_argument("--block-size", type=_int_in(3, 21), default=5, help="SGBM block side, odd px (default 5)")
+    ss.add_argument("--mode", choices=list(MODES), default="3way", help="SGBM mode (default 3way; hh: 8 paths)")
+    ss.add_argument("--combine", choices=list(COMBINE), default="median", help="several frames: median of the "
+                    "per-frame disparities (default) or mean_image (average the images, match once)")
+    ss.add_argument("--lr-max-diff-px", type=_positive, default=1.0, help="left-right check tolerance (default 1 px)")
+    ss.add_argument("--no-lr-check", action="store_true", help="keep pixels that fail the left-right check")
+    ss.add_argument("--no-refine", action="store_true", help="SGBM's 1/16 px disparities without the sub-pixel "
+                    "Lucas-Kanade refinement")
+    ss.add_argument("--depth", dest="depth_output", help="also write the z-depth map (m) of the left image as .npy")
+    ss.add_argument("--preview", dest="preview_output", help="also write a PNG of the left image with the depths "
+                    "coloured")
+    ss.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ss.add_argument("-o", "--output", required=True, help="point cloud to write (.ply, .pcd or .npy)")
+    ss.set_defaults(func=_register_stereo_surface)
+
     dg = rsub.add_parser("digitize", help="pointer tip positions (tracker or reference-marker frame) as a points CSV")
     dg.add_argument("pointer", help="TUM file of T_tracker_pointer (stamp-0 lines = hidden)")
     dg.add_argument("--tip", required=True, help="pivot result YAML (calibrate pivot): the tip in the pointer frame")
@@ -451,6 +554,29 @@ def build_parser():
     he.add_argument("--z-output", help="Z YAML (axzb; default: OUTPUT with _Z)")
     he.add_argument("-o", "--output", required=True, help="transform YAML of X to write")
     he.set_defaults(func=_calibrate_hand_eye)
+
+    hp = csub.add_parser("hand-eye-from-phantom", help="X = T_tracker_rig⁻¹ · T_tracker_phantom · T_cam_phantom⁻¹ "
+                         "(the point-cloud route, no sweep), with its first-order covariance")
+    hp.add_argument("--rig", required=True, help="TUM of the still rig marker T_tracker_rig (averaged)")
+    hp.add_argument("--surface", required=True, help="transform YAML T_cam_phantom ('register surface')")
+    ph_src = hp.add_mutually_exclusive_group(required=True)
+    ph_src.add_argument("--phantom", help="transform YAML T_tracker_phantom ('register phantom')")
+    ph_src.add_argument("--phantom-marker", help="TUM of the still phantom marker T_tracker_phantommarker (averaged; "
+                        "with --registration)")
+    hp.add_argument("--registration", help="transform YAML T_phantommarker_phantom ('register phantom' on points "
+                    "digitised with --reference)")
+    hp.add_argument("--window", type=_finite, nargs=2, metavar=("T0", "T1"), help="use the TUM samples in [T0, T1] s")
+    hp.add_argument("--hand-eye", help="transform YAML of a hand-eye X to compare with")
+    hp.add_argument("--max-spread-mm", type=_positive, default=0.5, help="a still marker's samples stay within this of "
+                    "their mean (default 0.5 mm)")
+    hp.add_argument("--max-spread-deg", type=_positive, default=0.2, help="… and within this angle (default 0.2°)")
+    hp.add_argument("--samples", type=_int_in(0, 10 ** 6), default=2000, help="Monte-Carlo check samples (default 2000)")
+    hp.add_argument("--seed", type=_seed, default=0)
+    hp.add_argument("--parent", type=_plain_name, default="microscope_marker", help="frame names written for X "
+                    "(default microscope_marker → left)")
+    hp.add_argument("--child", type=_plain_name, default="left")
+    hp.add_argument("-o", "--output", required=True, help="transform YAML of X to write")
+    hp.set_defaults(func=_calibrate_hand_eye_from_phantom)
 
     def camera_options(p):
         p.add_argument("--board", required=True, help="board YAML (chessboard or ChArUco)")
@@ -589,6 +715,27 @@ def build_parser():
                     help="levels of detail of the pyrender backend: coarser meshes where their distance to the full "
                          "mesh projects to at most PX pixels (default 0.25; 0: full meshes)")
     rn.set_defaults(func=_render)
+
+    rf = sub.add_parser("refine", help="refine each frame's object poses by aligning the rendered silhouettes to the "
+                                       "frames (region-based, both stereo views, the chain's pose as prior)")
+    rf.add_argument("session", help="session.yaml (or its folder)")
+    rf.add_argument("--out", required=True, help="folder for the refined session, refine.csv, covariances and report")
+    rf.add_argument("--objects", nargs="+", help="objects to refine (default: all)")
+    prior = rf.add_mutually_exclusive_group()
+    prior.add_argument("--chain", help="chain YAML (as `analyze chain` reads it, camera → object): its first-order "
+                                       "covariance is the prior")
+    rf.add_argument("--prior-sigma-mm", type=_bounded(0.0, 1e3), default=0.3, metavar="MM",
+                    help="per-axis σ of the chain's translation (default 0.3; ignored with --chain)")
+    rf.add_argument("--prior-sigma-deg", type=_bounded(0.0, 90.0), default=0.2, metavar="DEG",
+                    help="per-axis σ of the chain's rotation (default 0.2; ignored with --chain)")
+    rf.add_argument("--smooth", nargs="?", type=_bounded(0.0, 1e3), const=1.0, default=0.0, metavar="FRAMES",
+                    help="average the refined corrections over neighbouring frames (Gaussian σ, default 1 frame)")
+    views = rf.add_mutually_exclusive_group()
+    views.add_argument("--stereo", action="store_true", default=None,
+                       help="require the session's stereo rig (default: use it when the session has one)")
+    views.add_argument("--mono", dest="stereo", action="store_false", help="refine each camera alone")
+    rf.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rf.set_defaults(func=_refine)
 
     pk = sub.add_parser("package", help="render labels for a session and write one HDF5 training set")
     pk.add_argument("session", nargs="+", help="session.yaml (or its folder); several: packaged on Dask")

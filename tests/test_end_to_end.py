@@ -85,3 +85,43 @@ def test_stage_results_are_close_to_the_ground_truth(demo):
     assert np.linalg.norm(tip - np.array(gt["pointer_tip"])) < 0.5e-3
     T = read_transform_yaml(work / "registration" / "T_phantommarker_phantom.yaml").matrix
     assert np.linalg.norm(T[:3, 3] - np.array(gt["T_phantommarker_phantom"])[:3, 3]) < 1e-3
+
+
+def test_the_point_cloud_route_meets_its_targets_with_the_demos_own_calibration(demo):
+    """Issue 16 on the sample session, through the public commands and the demo's own stereo
+    calibration and phantom registration: T_left_phantom from the stereo surface within 0.2 mm /
+    0.1° of the truth, X from this route within 0.3 mm / 0.1°, both in the report beside the
+    hand-eye X."""
+    from pipelines.geometry import pose_error
+    from pipelines.io import read_cloud, read_transform_yaml
+    gt = yaml.safe_load((demo["session"] / "ground_truth.yaml").read_text())
+    work = demo["result"]["work"]
+    cloud = read_cloud(work / "surface" / "cloud.ply")
+    assert len(cloud.points) > 50_000 and cloud.confidence is not None
+    T = read_transform_yaml(work / "surface" / "T_left_phantom.yaml")
+    dt, dr = pose_error(T.matrix, np.array(gt["sequences"]["surface"]["T_left_phantom"]))
+    assert dt < 0.2e-3 and np.degrees(dr) < 0.1, (dt, np.degrees(dr))
+    X = read_transform_yaml(work / "calib" / "X_from_phantom.yaml")
+    dt, dr = pose_error(X.matrix, np.array(gt["X_microscope_marker_left"]))
+    assert dt < 0.3e-3 and np.degrees(dr) < 0.1, (dt, np.degrees(dr))
+    assert X.covariance is not None
+    md = demo["result"]["report_md"].read_text()
+    assert "X from the phantom translation" in md and "X from the hand-eye sweep translation" in md
+
+
+def test_refinement_stage_improves_the_noisy_drill_and_keeps_the_clean_one(demo):
+    """Issue 17's demo stage: with 0.3 mm / 0.2° chain noise the refined drill is closer to the truth
+    (translation, rotation, IoU) and without added noise it is not worse (medians)."""
+    from pipelines.samples.refine_demo import median_stats
+    from pipelines.refine.refine_files import accuracy_vs_truth
+    ses, work = demo["session"], demo["result"]["work"]
+    truth = {c: ses / "ground_truth" / f"drilling_{c}_drill.tum" for c in ("left", "right")}
+    cams = {c: ses / "ground_truth" / f"{c}.yaml" for c in ("left", "right")}
+    for before, after, worse_ok in ((work / "session" / "session.yaml", work / "refine" / "chain_prior" / "session.yaml", 1.02),
+                                    (work / "refine" / "noisy_session" / "session.yaml",
+                                     work / "refine" / "noisy" / "session.yaml", 0.8)):
+        b = median_stats(accuracy_vs_truth(before, "drill", truth, cams))
+        a = median_stats(accuracy_vs_truth(after, "drill", truth, cams))
+        assert a["translation_mm"] <= worse_ok * b["translation_mm"], (a, b)
+        assert a["rotation_deg"] <= worse_ok * b["rotation_deg"], (a, b)
+        assert a["iou"] >= b["iou"] - 1e-3, (a, b)

@@ -13,6 +13,7 @@ module                 format
 :mod:`.frames`         frames CSV ``file,frame_time`` and frame-time CSVs
 :mod:`.session_yaml`   session.yaml (read and write)
 :mod:`.mesh`           triangle meshes (STL, PLY, OBJ, OFF) through open3d
+:mod:`.cloud`          point clouds: PLY (ascii/binary), PCD (ascii/binary), NPY (N×3, N×4 with confidence)
 :mod:`.bag`            ROS 1 bags and ROS 2 bag folders through rosbags' AnyReader
 :mod:`.spec`           the YAML loader and the declarative checker every YAML reader uses
 :mod:`.base`           atomic writes, text reading, number and name checks shared by all
@@ -29,6 +30,7 @@ only by the functions that need them.
 
 from .base import (MAX_ABS_COORDINATE_M, PLAIN_NAME, UNIT_SCALE, atomic_write, check_coordinates, check_name,
                    content_lines, is_plain_name, parse_float, plain, read_bytes, read_lines, read_text)
+from .cloud import CLOUD_SUFFIXES, PointCloudData, read_cloud, write_cloud
 from .chain_yaml import CHAIN_SPEC, ChainFile, ChainLinkRecord, read_chain_yaml, write_chain_yaml
 from .camera_yaml import (CAMERA_YAML_KEYS, DISTORTION_MODELS, REFUSED_MODELS, CameraModel, check_camera_model,
                           read_camera_yaml, write_camera_yaml)
@@ -54,6 +56,7 @@ _check_camera_model = check_camera_model
 __all__ = [
     "MAX_ABS_COORDINATE_M", "PLAIN_NAME", "UNIT_SCALE", "atomic_write", "check_coordinates", "check_name",
     "content_lines", "is_plain_name", "parse_float", "plain", "read_bytes", "read_lines", "read_text",
+    "CLOUD_SUFFIXES", "PointCloudData", "read_cloud", "write_cloud",
     "CHAIN_SPEC", "ChainFile", "ChainLinkRecord", "read_chain_yaml", "write_chain_yaml",
     "CAMERA_YAML_KEYS", "DISTORTION_MODELS", "REFUSED_MODELS", "CameraModel", "check_camera_model",
     "read_camera_yaml", "write_camera_yaml",

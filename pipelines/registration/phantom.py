@@ -134,14 +134,20 @@ def prepare_phantom(mesh, n_target=10000, n_coarse=3000, seed=0):
 @dataclass
 class _SurfaceFit:
     """Exact distances of points (mesh frame) to the mesh: closest points and triangle normals
-    (N, 3), signed distances along the normal minus the tip radius (N,)."""
+    (N, 3), signed distances along the normal minus the tip radius (N,); usable (N,) bool: the
+    closest triangle faces the viewpoint (all True without one)."""
 
     closest: np.ndarray
     normals: np.ndarray
     residuals: np.ndarray
+    usable: np.ndarray
 
 
-def _surface_fit(model, points_mesh, tip_radius):
+def _surface_fit(model, points_mesh, tip_radius, viewpoint_mesh=None, min_cos_incidence=0.0):
+    """The :class:`_SurfaceFit` of points (mesh frame). With ``viewpoint_mesh`` (3,), a point is
+    usable only where its closest triangle's normal is within arccos(min_cos_incidence) of the
+    direction to the viewpoint: a camera sees no back faces, and a face seen at a grazing angle
+    is where background beside it (a drape along a wall) would pass for the surface."""
     import open3d as o3d
 
     q = model.scene.compute_closest_points(o3d.core.Tensor(points_mesh.astype(np.float32)))
@@ -151,7 +157,12 @@ def _surface_fit(model, points_mesh, tip_radius):
     diff = points_mesh - closest
     dist = np.linalg.norm(diff, axis=1)
     side = np.where(np.einsum("ij,ij->i", diff, normals) < 0, -1.0, 1.0)
-    return _SurfaceFit(closest, normals, side * dist - tip_radius)
+    usable = np.ones(len(dist), dtype=bool)
+    if viewpoint_mesh is not None:
+        to_view = viewpoint_mesh - closest
+        cos = np.einsum("ij,ij->i", to_view, normals) / np.maximum(np.linalg.norm(to_view, axis=1), 1e-12)
+        usable = cos >= min_cos_incidence
+    return _SurfaceFit(closest, normals, side * dist - tip_radius, usable)
 
 
 # --------------------------------------------------------------------------- registration
@@ -245,7 +256,7 @@ def so3_starts(n):
     return geometry.quat_to_matrix(q)
 
 
-def _check_points(points, model, tip_radius):
+def _check_points(points, model, tip_radius, max_span_ratio=1.5):
     try:
         P = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError):
@@ -258,7 +269,7 @@ def _check_points(points, model, tip_radius):
     if len(bad):
         raise RegistrationError(f"phantom: NaN or infinity in point(s) {bad[:10].tolist()}")
     span = float(np.linalg.norm(P.max(axis=0) - P.min(axis=0)))
-    if span > 1.5 * (model.diagonal + 2 * tip_radius):
+    if max_span_ratio is not None and span > max_span_ratio * (model.diagonal + 2 * tip_radius):
         raise RegistrationError(f"phantom: the points span {span * 1e3:.1f} mm but the mesh only "
                                 f"{model.diagonal * 1e3:.1f} mm (bounding-box diagonals): wrong units, wrong mesh, "
                                 "or points not on the phantom")
@@ -316,16 +327,22 @@ def _icp(source, targets, T_mesh_tracker, max_iterations):
     return T
 
 
-def _refine_exact(model, P, T_mesh_tracker, tip_radius, max_distance, iterations=3):
+def _refine_exact(model, P, T_mesh_tracker, tip_radius, max_distance, iterations=3, view=None):
     """Gauss–Newton point-to-plane steps against the exact triangles (closest points from the
     RaycastingScene), over points within ``max_distance``; removes the bias of fitting to a
     finite surface sample. Linearises y' = c + (I + [ω]×)(y − c) + v about the centroid c of
-    the mapped points y; returns (T_mesh_tracker, the final _SurfaceFit)."""
+    the mapped points y; ``view``: None or (viewpoint in the points' frame, min cos incidence),
+    see :func:`_surface_fit`. Returns (T_mesh_tracker, the final _SurfaceFit)."""
     T = np.array(T_mesh_tracker)
+
+    def surface_fit(T):
+        where = (geometry.transform_points(T, view[0]), view[1]) if view is not None else ()
+        return _surface_fit(model, geometry.transform_points(T, P), tip_radius, *where)
+
     for _ in range(iterations):
         y = geometry.transform_points(T, P)
-        fit = _surface_fit(model, y, tip_radius)
-        use = np.abs(fit.residuals) <= max_distance
+        fit = surface_fit(T)
+        use = (np.abs(fit.residuals) <= max_distance) & fit.usable
         if use.sum() < 6:
             return T, fit
         c = y[use].mean(axis=0)
@@ -337,10 +354,10 @@ def _refine_exact(model, P, T_mesh_tracker, tip_radius, max_distance, iterations
         T = dT @ T
         if np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-9:
             break
-    return T, _surface_fit(model, geometry.transform_points(T, P), tip_radius)
+    return T, surface_fit(T)
 
 
-def _pose_covariance(P, fit, T_mesh_tracker, inliers):
+def _pose_covariance(P, fit, T_mesh_tracker, inliers, sandwich=False):
     """σ̂², Cov([δt, δφ]) of T_tracker_phantom and the scaled Jacobian's condition number.
 
     Residual rᵢ = signed distance − r_tip ≈ nᵢ·(pᵢ − xᵢ) − r_tip, with xᵢ, nᵢ the closest
@@ -349,7 +366,10 @@ def _pose_covariance(P, fit, T_mesh_tracker, inliers):
     ∂rᵢ/∂δ = −[nᵢᵀ, ((xᵢ − t) × nᵢ)ᵀ]. Gauss–Newton: Cov = σ̂² (JᵀJ)⁻¹ with
     σ̂² = Σrᵢ²/(n − 6) (independent noise along the normal, correspondences taken as exact;
     see Censi, "An accurate closed-form estimate of ICP's covariance", ICRA 2007, for the
-    term this leaves out).
+    term this leaves out). With ``sandwich`` the noise may differ from point to point (a camera's
+    error lies along its rays, so a face seen obliquely has less of it along its normal):
+    Cov = (JᵀJ)⁻¹ (Σ rᵢ² JᵢᵀJᵢ) (JᵀJ)⁻¹ · n/(n − 6) (White, "A heteroskedasticity-consistent
+    covariance matrix estimator", Econometrica 48(4), 1980, HC1).
     """
     T_tp = geometry.invert_transform(T_mesh_tracker)
     R, t = T_tp[:3, :3], T_tp[:3, 3]
@@ -363,12 +383,17 @@ def _pose_covariance(P, fit, T_mesh_tracker, inliers):
     s = np.linalg.svd(Jc, compute_uv=False)
     condition = float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
     sigma2 = float(r @ r / (len(r) - 6))
-    return sigma2, sigma2 * np.linalg.pinv(J.T @ J), condition
+    JtJ_inv = np.linalg.pinv(J.T @ J)
+    if sandwich:
+        meat = np.einsum("i,ij,ik->jk", r ** 2, J, J) * len(r) / (len(r) - 6)
+        return sigma2, JtJ_inv @ meat @ JtJ_inv, condition
+    return sigma2, sigma2 * JtJ_inv, condition
 
 
 def register_phantom(points_tracker, mesh, landmarks=None, T_init=None, n_starts=64, inlier_threshold=1e-3,
                      min_inlier_fraction=0.5, tip_radius=0.0, schedule=None, max_iterations=30,
-                     max_condition=1e3):
+                     max_condition=1e3, max_span_ratio=1.5, viewpoint=None, max_incidence=np.deg2rad(75.0),
+                     covariance="gauss-newton"):
     """Register surface points digitised in the tracker frame to a phantom mesh.
 
     points_tracker: (N, 3) m, N ≥ 6, points on the phantom's surface (e.g. from
@@ -388,9 +413,15 @@ def register_phantom(points_tracker, mesh, landmarks=None, T_init=None, n_starts
     depend on the sample density. Distances, inliers and covariance use the exact triangles.
     tip_radius: ball-tip radius (m); the points are then that far outside the surface.
     Returns a :class:`PhantomResult`. Raises :class:`RegistrationError` for too few points,
-    NaN, points spanning more than the mesh, fewer than ``min_inlier_fraction`` of points
+    NaN, points spanning more than ``max_span_ratio`` × the mesh's diagonal (None: no limit, for
+    clouds that also hold background), fewer than ``min_inlier_fraction`` of points
     within ``inlier_threshold`` of the surface after ICP, or a pose the points do not fix
     (Jacobian condition number above ``max_condition``: e.g. points on one flat face).
+    viewpoint: (3,) the sensor's origin in the points' frame (a camera cloud: zeros), or None;
+    with it, a point counts (in the fit, the inliers and the score) only where its closest
+    triangle faces the viewpoint within ``max_incidence`` (rad): see :func:`_surface_fit`.
+    covariance: 'gauss-newton' (one noise level for all points) or 'sandwich' (per-point noise
+    from the residuals): see :func:`_pose_covariance`.
     """
     import open3d as o3d
 
@@ -399,19 +430,21 @@ def register_phantom(points_tracker, mesh, landmarks=None, T_init=None, n_starts
     if not (np.isfinite(tip_radius) and tip_radius >= 0 and inlier_threshold > 0):
         raise RegistrationError(f"phantom: need tip_radius >= 0 and inlier_threshold > 0, "
                                 f"got {tip_radius}, {inlier_threshold}")
-    P = _check_points(points_tracker, model, tip_radius)
+    P = _check_points(points_tracker, model, tip_radius, max_span_ratio)
     starts, start_kind, lm = _initial_poses(P, model, T_init, landmarks, n_starts)
     schedule = tuple(schedule) if schedule is not None else default_schedule(model, inlier_threshold)
 
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
     fine, coarse = _target_cloud(model.target, tip_radius), _target_cloud(model.coarse, tip_radius)
     stages = [(d, coarse if d >= 1.5 * model.coarse_spacing else fine) for d in schedule]
+    view = None if viewpoint is None else (np.asarray(viewpoint, dtype=np.float64).reshape(3), np.cos(max_incidence))
     finals, fits, scores = [], [], []
     for T0 in starts:
-        T, fit = _refine_exact(model, P, _icp(source, stages, T0, max_iterations), tip_radius, schedule[-1])
+        T, fit = _refine_exact(model, P, _icp(source, stages, T0, max_iterations), tip_radius, schedule[-1], view=view)
         finals.append(T)
         fits.append(fit)
-        scores.append(np.mean(np.minimum(np.abs(fit.residuals), inlier_threshold) ** 2))
+        scores.append(np.mean(np.where(fit.usable, np.minimum(np.abs(fit.residuals), inlier_threshold),
+                                       inlier_threshold) ** 2))
     best = int(np.argmin(scores))
     T_mt, fit = finals[best], fits[best]
     T_tp_all = geometry.invert_transform(np.array(finals))
@@ -420,10 +453,10 @@ def register_phantom(points_tracker, mesh, landmarks=None, T_init=None, n_starts
     runner_up = None
     if not agree.all():
         other = np.flatnonzero(~agree)[np.argmin(np.array(scores)[~agree])]
-        runner_up = float(np.mean(np.abs(fits[other].residuals) <= inlier_threshold))
+        runner_up = float(np.mean((np.abs(fits[other].residuals) <= inlier_threshold) & fits[other].usable))
 
     distances = np.abs(fit.residuals)
-    inliers = distances <= inlier_threshold
+    inliers = (distances <= inlier_threshold) & fit.usable
     if inliers.mean() < min_inlier_fraction:
         raise RegistrationError(
             f"phantom: only {inliers.mean():.0%} of {len(P)} points lie within {inlier_threshold * 1e3:.2f} mm of the "
@@ -431,7 +464,9 @@ def register_phantom(points_tracker, mesh, landmarks=None, T_init=None, n_starts
             "points not on this phantom, wrong units, or a start too far from the truth")
     if inliers.sum() < 7:
         raise RegistrationError(f"phantom: only {inliers.sum()} inliers; need at least 7 to fit 6 degrees of freedom")
-    sigma2, cov, condition = _pose_covariance(P, fit, T_mt, inliers)
+    if covariance not in ("gauss-newton", "sandwich"):
+        raise RegistrationError(f"phantom: covariance must be 'gauss-newton' or 'sandwich', got {covariance!r}")
+    sigma2, cov, condition = _pose_covariance(P, fit, T_mt, inliers, sandwich=covariance == "sandwich")
     if condition > max_condition:
         raise RegistrationError(
             f"phantom: the points do not fix the pose (Jacobian condition number {condition:.3g} > "

@@ -20,7 +20,13 @@ cached) is processed with the public command line only, one ``ambfpp`` call per 
 14. the chain sensitivity (``analyze chain``'s first-order propagation) that predicts the drill
     pose error and says which link limits it;
 15. end-to-end: the drill's packaged labels against the true poses (and that prediction), masks
-    against masks rendered from the true poses through the true camera.
+    against masks rendered from the true poses through the true camera;
+16. the point-cloud route, X without the hand-eye sweep: ``register stereo-surface`` (the still
+    stereo view of the phantom → a cloud in the left camera), ``register surface`` (→
+    T_left_phantom), ``calibrate hand-eye-from-phantom`` (X from the microscope marker, the
+    phantom registration and T_left_phantom), beside the hand-eye X and the truth.
+17. ``refine``: the drill's poses refined against the stereo frames (region-based, with the chain's
+    covariance as the prior), as recorded and with added chain noise, against the truth.
 
 Each stage's result is compared with the ground truth and with its own predicted uncertainty;
 ``report.md`` and ``report.html`` (with the plots and overlays) go to the output folder, and a
@@ -137,7 +143,7 @@ def _fmt(v, spec):
 # --------------------------------------------------------------------------- the stages
 def _stage_export(run, ses, work):
     with run.stage("export the tracker streams (bag export)") as st:
-        for seq in ("pivot_pointer", "pivot_drill", "digitization", "handeye", "drilling"):
+        for seq in ("pivot_pointer", "pivot_drill", "digitization", "handeye", "drilling", "surface"):
             run.cli(st, "bag", "export", ses / f"{seq}.bag", "--out", work / "tracker" / seq)
         n = sum(1 for _ in (work / "tracker").rglob("*.tum"))
         st.rows.append(("TUM files written", str(n), "", "", ""))
@@ -260,6 +266,45 @@ def _stage_phantom(run, ses, work, gt):
         st.rows.append(("surface displacement over the mesh", "", f"{np.sqrt((d ** 2).sum(1).mean()) * 1e3:.3f} mm RMS",
                         "", ""))
     return out
+
+
+def _stage_surface(run, ses, work, gt, reg):
+    """The point-cloud route (issue 16) with the demo's own stereo calibration and registration."""
+    from ..io import read_transform_yaml
+    if not (ses / "surface").is_dir():
+        return
+    with run.stage("point-cloud route: X from the stereo surface (register stereo-surface, register surface, "
+                   "calibrate hand-eye-from-phantom)") as st:
+        d, calib = work / "surface", work / "calib"
+        cloud, T_lp = d / "cloud.ply", d / "T_left_phantom.yaml"
+        text = run.cli(st, "register", "stereo-surface", ses / "surface" / "left", ses / "surface" / "right",
+                       "--stereo", calib / "stereo.yaml", "--camera-left", calib / "left.yaml",
+                       "--camera-right", calib / "right.yaml", "--preview", d / "preview.png", "-o", cloud)
+        st.notes.append(text.strip().splitlines()[-1])
+        if (d / "preview.png").exists():
+            st.images.append(os.path.relpath(d / "preview.png", run.out))
+        text = run.cli(st, "register", "surface", cloud, ses / "meshes" / "phantom.stl", "--mesh-units", "mm",
+                       "--parent", "left", "-o", T_lp)
+        st.notes.append(text.strip().splitlines()[0])
+        rec = read_transform_yaml(T_lp)
+        seq = gt["sequences"]["surface"]
+        st.rows += _transform_rows("T_left_phantom (stereo surface)", rec.matrix, np.array(seq["T_left_phantom"], float),
+                                   rec.covariance)
+        X_he, X = calib / "X_microscope_marker_left.yaml", calib / "X_from_phantom.yaml"
+        tracker = work / "tracker" / "surface"
+        run.cli(st, "calibrate", "hand-eye-from-phantom", "--rig", tracker / "Microscope.tum",
+                "--phantom-marker", tracker / "Phantom.tum", "--registration", reg, "--surface", T_lp,
+                "--hand-eye", X_he, "--parent", "microscope_marker", "--child", "left", "-o", X)
+        X_true = np.array(gt["X_microscope_marker_left"], float)
+        rec = read_transform_yaml(X)
+        st.rows += _transform_rows("X from the phantom", rec.matrix, X_true, rec.covariance)
+        he = read_transform_yaml(X_he)
+        st.rows += _transform_rows("X from the hand-eye sweep", he.matrix, X_true, he.covariance)
+        st.notes.append("Both routes use the demo's own stereo calibration; the point-cloud route needs no board "
+                        "sweep, only a still view of the phantom. Its error includes the stereo calibration's "
+                        "(baseline and focal length scale the depth), the phantom registration's and the "
+                        "tracker's; the reference system reports 0.2 mm phantom pose error for its learned stereo "
+                        "(ICP baselines 0.7 mm).")
 
 
 def _stage_session(run, ses, work, gt, offset, frames, reg):
@@ -559,11 +604,14 @@ def run_demo(out_dir, session_dir=None, echo=print) -> dict:
     offset = _stage_hand_eye(run, ses, work, gt, frames_he["left"])
     _stage_pivots(run, work, gt)
     reg = _stage_phantom(run, ses, work, gt)
+    _stage_surface(run, ses, work, gt, reg)
     frames_dr = _stage_deinterlace(run, ses, work, "drilling", sides=("left", "right"))
     session_yaml = _stage_session(run, ses, work, gt, offset, frames_dr, reg)
     h5 = _stage_labels(run, work, session_yaml)
     limiting, predicted = _stage_chain(run, work, gt)
     figs = _stage_end_to_end(run, ses, work, gt, h5, session_yaml, predicted)
+    from .refine_demo import stage_refine
+    stage_refine(run, ses, work, gt, session_yaml)
     with run.stage("haptic → tracker registration (recorded sample, register evaluate)") as st:
         text = haptic_tracker_evaluation(out)
         st.rows += [tuple(c.strip() for c in line.strip("|").split("|"))[:5] for line in text.splitlines()

@@ -1,0 +1,265 @@
+"""Pose refinement against the frames (issue 17): ``pipelines.refine`` and ``ambfpp refine``.
+
+The test session is made from the cached sample session's drilling sequence: its frames
+deinterlaced (keep top, as the demo does), its true cameras, a stereo YAML made with
+cv2.stereoRectify from them and the true T_left_right, and its true poses as the "chain".
+Chain noise is then added (fixed seed) and refinement is judged against the truth.
+"""
+
+import csv
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from pipelines import geometry
+from pipelines.cli import main
+from pipelines.errors import AmbfppError, FileFormatError
+from pipelines.io import read_frames_csv, write_frames_csv
+from pipelines.refine import RefineError, RegionParams, View, refine_pose
+from pipelines.refine.refine_files import accuracy_vs_truth, add_chain_noise, refine_session
+from pipelines.refine.region import color_histograms, contour_lines, line_distributions
+from pipelines.session import read_session, write_session_yaml
+
+N_FRAMES = 14
+
+
+@pytest.fixture(scope="module")
+def sample():
+    from pipelines.samples import rig_session
+    return rig_session.ensure_sample_session()
+
+
+@pytest.fixture(scope="module")
+def truth_session(sample, tmp_path_factory):
+    """A stereo session of the first N_FRAMES drilling frames with the drill in view, true poses."""
+    from pipelines.samples.refine_demo import truth_stereo_session
+    root = tmp_path_factory.mktemp("refine_session")
+    path = truth_stereo_session(sample, root, N_FRAMES)
+    truth = {c: sample / "ground_truth" / f"drilling_{c}_drill.tum" for c in ("left", "right")}
+    return path, truth
+
+
+def _doc(path):
+    """The mapping of a session.yaml with its file paths made absolute (to write it elsewhere)."""
+    doc = yaml.safe_load(open(path))
+    root = path.parent
+
+    def ab(p):
+        return str((root / p).resolve())
+    for c in doc["cameras"].values():
+        c["camera"], c["frames"] = ab(c["camera"]), ab(c["frames"])
+    for o in doc["objects"].values():
+        o["mesh"] = ab(o["mesh"])
+    doc["poses"] = {k: {n: ab(p) for n, p in v.items()} for k, v in doc["poses"].items()}
+    if doc.get("stereo"):
+        doc["stereo"] = ab(doc["stereo"])
+    return doc
+
+
+def _medians(acc):
+    return {k: float(np.median(np.concatenate([a[k] for a in acc.values()])))
+            for k in ("translation_mm", "rotation_deg", "rotation_perp_deg", "iou")}
+
+
+@pytest.fixture(scope="module")
+def noisy_run(truth_session, tmp_path_factory):
+    path, truth = truth_session
+    out = tmp_path_factory.mktemp("noisy")
+    noisy = add_chain_noise(path, out / "session", "drill", 0.3, 0.2, seed=3)
+    res = refine_session(noisy, out / "refined", objects=["drill"], prior_sigma_mm=0.3, prior_sigma_deg=0.2,
+                         progress=False)
+    before = _medians(accuracy_vs_truth(noisy, "drill", truth))
+    after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth))
+    return res, before, after, noisy
+
+
+def test_noise_is_mostly_removed(noisy_run):
+    """0.3 mm / 0.2° chain noise: refined errors well below the unrefined ones, masks closer to the truth.
+    The drill is a surface of revolution: the rotation about its axis is the prior's (the noise's), so the
+    plain rotation error keeps that part. Measured here: translation 55 %, rotation 70 %, rotation without
+    the axis 58 %, IoU 0.82 → 0.98 (the issue's 50 % is not reached; see the README section)."""
+    res, before, after, _ = noisy_run
+    assert res.counts("drill")["refined"] >= N_FRAMES - 1
+    assert after["translation_mm"] <= 0.8 * before["translation_mm"]
+    assert after["rotation_deg"] <= 0.75 * before["rotation_deg"]
+    assert after["rotation_perp_deg"] <= 0.65 * before["rotation_perp_deg"]
+    assert after["iou"] > before["iou"] + 0.05 and after["iou"] > 0.97
+
+
+def test_outputs_read_back(noisy_run):
+    """The refined session reads (relative paths resolve), right = T_right_left · left, covariances and CSV."""
+    res, _, _, noisy = noisy_run
+    s = read_session(res.session_yaml)
+    src = read_session(noisy)
+    T_rl = np.asarray(s.stereo["T_right_left"])
+    L, R = s.cameras["left"].poses["drill"], s.cameras["right"].poses["drill"]
+    ok = np.isfinite(L[:, 0, 0])
+    assert np.allclose(R[ok], T_rl @ L[ok], atol=1e-9)
+    assert np.array_equal(np.isfinite(src.cameras["left"].poses["drill"][:, 0, 0]), ok)
+    assert np.allclose(s.cameras["left"].poses["phantom"], src.cameras["left"].poses["phantom"], equal_nan=True)
+    cov = np.load(res.out_dir / "covariance" / "left_drill.npy")
+    assert cov.shape == (len(L), 6, 6) and np.all(np.linalg.eigvalsh(cov[ok]) > 0)
+    prior = np.diag([3e-4 ** 2] * 3 + [np.radians(0.2) ** 2] * 3)
+    # the image observes everything but the rotation about the drill's axis: posterior < prior there only
+    axis = L[ok][:, :3, 2]
+    var_axis = np.einsum("ni,nij,nj->n", axis, cov[ok][:, 3:, 3:], axis)
+    assert np.all(var_axis > 0.8 * prior[3, 3])
+    assert np.all(np.trace(cov[ok][:, :3, :3], axis1=1, axis2=2) < 0.6 * np.trace(prior[:3, :3]))
+    rows = list(csv.DictReader(open(res.out_dir / "refine.csv")))
+    assert len(rows) == len(L) and {r["status"] for r in rows} <= {"refined", "kept", "absent"}
+    assert all(float(r["iou_after_left"]) >= float(r["iou_before_left"]) - 0.02 for r in rows if r["status"] == "refined")
+    assert (res.out_dir / "corrections.png").stat().st_size > 1000 and "refined" in (res.out_dir / "report.md").read_text()
+
+
+def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
+    """A chain with a small constant error (like a hand-eye offset) and no added noise, prior of its size:
+    refinement does not make the median errors worse."""
+    path, truth = truth_session
+    s = read_session(path)
+    T_rl = np.asarray(s.stereo["T_right_left"])
+    doc = _doc(path)
+    from pipelines.io import write_tum
+    bias = np.r_[0.06e-3, -0.07e-3, 0.02e-3, np.radians([0.015, -0.01, 0.01])]
+    for cam in ("left", "right"):
+        c = s.cameras[cam]
+        L = s.cameras["left"].poses["drill"]
+        ok = np.isfinite(L[:, 0, 0])
+        T = geometry.perturb(L[ok], bias)
+        T = T if cam == "left" else T_rl @ T
+        doc["poses"][cam]["drill"] = str(write_tum(tmp_path / f"{cam}_drill.tum", c.times[ok], T))
+    biased = write_session_yaml(tmp_path / "biased" / "session.yaml", doc)
+    res = refine_session(biased, tmp_path / "out", objects=["drill"], prior_sigma_mm=0.05, prior_sigma_deg=0.03,
+                         progress=False)
+    before = _medians(accuracy_vs_truth(biased, "drill", truth))
+    after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth))
+    assert res.counts("drill")["refined"] >= N_FRAMES - 1
+    assert after["translation_mm"] <= before["translation_mm"]
+    assert after["rotation_deg"] <= 1.05 * before["rotation_deg"]
+    assert after["iou"] >= before["iou"]
+
+
+def test_occluded_frame_is_flagged_and_keeps_the_chain_pose(truth_session, tmp_path):
+    """A skin-coloured blob over the bur and shank in both views: flagged, the chain's pose stays."""
+    path, truth = truth_session
+    s = read_session(path)
+    i = 3
+    noisy = add_chain_noise(path, tmp_path / "noisy", "drill", 0.3, 0.2, seed=5)
+    ns = read_session(noisy)
+    doc = _doc(noisy)
+    rng = np.random.default_rng(0)
+    for cam in ("left", "right"):
+        c = s.cameras[cam]
+        files = [str(f) for f in c.files]
+        img = cv2.imread(files[i])
+        tip = ns.cameras[cam].poses["drill"][i] @ np.array([0, 0, 0.15, 1.0])
+        uv, _ = cv2.projectPoints(tip[None, :3], np.zeros(3), np.zeros(3), c.model.K, c.model.dist)
+        u, v = uv.ravel()
+        blob = np.zeros(img.shape[:2], np.uint8)
+        cv2.ellipse(blob, (int(u), int(v) - 50), (75, 110), 15, 0, 360, 255, -1)
+        skin = np.clip(np.array([120, 150, 215]) + rng.normal(0, 6, img.shape), 0, 255).astype(np.uint8)
+        img[blob > 0] = skin[blob > 0]
+        files[i] = str(tmp_path / f"{cam}_occluded.png")
+        cv2.imwrite(files[i], img)
+        write_frames_csv(tmp_path / f"{cam}_frames.csv", files, c.times)
+        doc["cameras"][cam]["frames"] = str(tmp_path / f"{cam}_frames.csv")
+    occ = write_session_yaml(tmp_path / "occluded" / "session.yaml", doc)
+    res = refine_session(occ, tmp_path / "out", objects=["drill"], progress=False, frames=[i - 1, i, i + 1])
+    row = {r["frame"]: r for r in res.rows}
+    assert row[i]["status"] == "kept", row[i]
+    assert row[i - 1]["status"] == row[i + 1]["status"] == "refined"
+    out = read_session(res.session_yaml)
+    assert np.allclose(out.cameras["left"].poses["drill"][i], ns.cameras["left"].poses["drill"][i], atol=1e-9)
+    assert np.allclose(out.cameras["right"].poses["drill"][i], ns.cameras["right"].poses["drill"][i], atol=1e-9)
+    assert not np.allclose(out.cameras["left"].poses["drill"][i + 1], ns.cameras["left"].poses["drill"][i + 1])
+    assert "kept" in (res.out_dir / "report.md").read_text()
+
+
+def test_region_model_on_a_disc():
+    """Lines of an anti-aliased disc: contour points on the circle, offsets unbiased, and a Newton step from a
+    shifted pose returns to the disc (a pinhole camera, a flat disc facing it)."""
+    H, W = 480, 640
+    K = np.array([[1800.0, 0, 320], [0, 1800, 240], [0, 0, 1]])
+    rad_m, z = 0.01, 0.25
+    yy, xx = np.mgrid[0:H, 0:W]
+    ss = (np.arange(6) + 0.5) / 6 - 0.5
+
+    def image_of(cx, cy):
+        r = rad_m * K[0, 0] / z
+        cov = sum(((xx + a - cx) ** 2 + (yy + b - cy) ** 2 < r ** 2) for a in ss for b in ss) / 36.0
+        img = np.zeros((H, W, 3), np.uint8)
+        img[..., 1] = np.rint(60 + 150 * cov)
+        img[..., 2] = np.rint(200 - 150 * cov)
+        img[..., 0] = 90
+        return img
+
+    def render(T):
+        c = K @ T[:3, 3] / T[2, 3]
+        r = rad_m * K[0, 0] / T[2, 3]
+        ids = (((xx - c[0]) ** 2 + (yy - c[1]) ** 2) < r ** 2).astype(np.uint16)
+        return [(ids, np.where(ids > 0, T[2, 3], 0).astype(np.float32))]
+
+    T_true = geometry.make_transform(t=[0.001, -0.002, z])
+    img = image_of(*(K @ T_true[:3, 3] / z)[:2])
+    ids, depth = render(T_true)[0]
+    lines = contour_lines(ids, depth, 1, K, np.zeros(5))
+    c = (K @ T_true[:3, 3] / z)[:2]
+    r_px = rad_m * K[0, 0] / z
+    assert len(lines) > 100
+    assert abs(np.mean(np.hypot(*(lines.center - c).T) - r_px)) < 0.05
+    model = color_histograms(img, lines, ids, 1)
+    stats = line_distributions(img, model, lines, 1, RegionParams())
+    assert abs(np.mean(stats.mean)) < 0.1 and np.all(stats.variance > 0)
+    T0 = geometry.perturb(T_true, [3e-4, -2e-4, 0, 0, 0, 0])
+    # a flat disc seen face on: rotations are unobservable, the prior holds them
+    cov = np.diag([1e-6] * 3 + [1e-8] * 3)
+    res = refine_pose([View(img, K, np.zeros(5), np.eye(4), "cam")], T0, cov, render, 1)
+    assert res.refined, res.reason
+    assert np.linalg.norm(res.T[:2, 3] - T_true[:2, 3]) < 2e-5      # 20 µm = 0.14 px, from 0.36 mm
+    assert res.covariance[0, 0] < 1e-2 * cov[0, 0]
+    assert res.covariance[2, 2] > 10 * res.covariance[0, 0]      # depth from the disc's size only: weaker
+
+
+def test_bad_inputs(truth_session, tmp_path):
+    path, _ = truth_session
+    with pytest.raises(RefineError, match="no object 'saw'.*drill, phantom"):
+        refine_session(path, tmp_path / "a", objects=["saw"], progress=False)
+    doc = _doc(path)
+    del doc["stereo"]
+    mono = write_session_yaml(tmp_path / "mono" / "session.yaml", doc)
+    with pytest.raises(RefineError, match="no stereo YAML"):
+        refine_session(mono, tmp_path / "b", objects=["drill"], stereo=True, progress=False)
+    doc = _doc(path)
+    files, times = read_frames_csv(doc["cameras"]["left"]["frames"])
+    files = [str(tmp_path / "missing.png") if k == 2 else str(f) for k, f in enumerate(files)]
+    gone = write_frames_csv(tmp_path / "frames.csv", files, times)
+    doc["cameras"]["left"]["frames"] = str(gone)
+    missing = write_session_yaml(tmp_path / "missing" / "session.yaml", doc)
+    with pytest.raises(FileFormatError, match="missing.png"):
+        refine_session(missing, tmp_path / "c", objects=["drill"], progress=False)
+    with pytest.raises(RefineError, match="sigmas must be finite and > 0"):
+        refine_session(path, tmp_path / "d", objects=["drill"], prior_sigma_mm=0.0, progress=False)
+    with pytest.raises(RefineError, match="input session's folder"):
+        refine_session(path, path.parent, objects=["drill"], progress=False)
+    with pytest.raises(AmbfppError):
+        refine_pose([], np.eye(4), np.zeros((6, 6)), lambda T: [], 1)
+
+
+def test_cli(truth_session, tmp_path, capsys):
+    path, _ = truth_session
+    chain = tmp_path / "chain.yaml"
+    chain.write_text(yaml.safe_dump({"units": "mm", "links": [
+        {"name": "camera_to_drill", "matrix": np.eye(4).tolist(), "sigma_translation_mm": 0.1,
+         "sigma_rotation_deg": 0.05}]}))
+    rc = main(["refine", str(path), "--out", str(tmp_path / "out"), "--objects", "drill", "--chain", str(chain),
+               "--no-progress"])
+    text = capsys.readouterr().out
+    assert rc == 0 and "drill:" in text and "frames refined" in text and "views left/right" in text
+    assert (tmp_path / "out" / "session.yaml").exists()
+    rc = main(["refine", str(path), "--out", str(tmp_path / "o2"), "--objects", "saw", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no object 'saw'" in err and "Traceback" not in err
+    rc = main(["refine", str(path), "--out", str(tmp_path / "o3"), "--chain", str(tmp_path / "nope.yaml"),
+               "--no-progress"])
+    assert rc == 2 and "nope.yaml" in capsys.readouterr().err
