@@ -127,6 +127,21 @@ def check_covariance(C, size=6, tol=COVARIANCE_TOL, name="covariance"):
     return C
 
 
+class PoseSigmas:
+    """Mixin for a result with a 6×6 pose ``covariance`` (translation then rotation, m and rad):
+    the per-axis standard deviations."""
+
+    @property
+    def std_translation_m(self):
+        """Per-axis σ (3,) of the translation, m."""
+        return np.sqrt(np.clip(np.diag(self.covariance)[:3], 0, None))
+
+    @property
+    def std_rotation_rad(self):
+        """Per-axis σ (3,) of the rotation, rad."""
+        return np.sqrt(np.clip(np.diag(self.covariance)[3:], 0, None))
+
+
 def make_transform(R=None, t=None):
     """Build 4×4 transforms from rotations (..., 3, 3) and translations (..., 3) in metres.
 

@@ -238,8 +238,11 @@ def test_bad_inputs_never_reach_the_output(rig):
 
 
 def test_steady_republish_keeps_commands_fresh_while_input_is_silent(rig):
-    peer, _, _, _ = rig
-    peer.publish(DRILL, [[stamp_now()] + pq_from_T(np.eye(4))])
+    peer, gt, _, _ = rig
+    # one input, then silence: count the commands from the first one that carries it (on a loaded
+    # machine the node may publish the previous pose a few more times before it reads the input)
+    send_and_wait(peer, DRILL, CMD["drill"], [[stamp_now()] + pq_from_T(np.eye(4))],
+                  expected_rigid(gt["W"], gt["drill_pre"], np.eye(4), gt["tip"]))
     for name in ("drill", "phantom"):
         start = peer.count(CMD[name])
         peer.wait(CMD[name], start + 25, timeout=3.0)

@@ -143,7 +143,7 @@ def compare_hand_eye(X, cov_X, X_other, cov_other=None) -> HandEyeComparison:
 
 
 @dataclass
-class HandEyeFromPhantom:
+class HandEyeFromPhantom(geometry.PoseSigmas):
     """Result of :func:`hand_eye_from_phantom`: ``X`` = T_rig_cam (4×4), ``covariance`` (6×6,
     first order, rig frame), ``analysis`` (the :class:`pipelines.calibration.chain.ChainAnalysis`,
     with the links, their shares and the Monte-Carlo check), ``comparison`` (a
@@ -154,14 +154,6 @@ class HandEyeFromPhantom:
     analysis: ChainAnalysis
     comparison: HandEyeComparison = None
     frames: tuple = ("rig", "camera")
-
-    @property
-    def std_translation_m(self):
-        return np.sqrt(np.clip(np.diag(self.covariance)[:3], 0, None))
-
-    @property
-    def std_rotation_rad(self):
-        return np.sqrt(np.clip(np.diag(self.covariance)[3:], 0, None))
 
     def lines(self):
         """The report for a person: X, its σ, the link shares, the comparison."""

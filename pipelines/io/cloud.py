@@ -163,6 +163,16 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
 _PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 
 
+def _binary_records(path, data, dt, n, offset, what):
+    """The ``n`` records of dtype ``dt`` from byte ``offset`` of ``data`` (a structured array
+    viewing the bytes); a truncated body is one error naming ``what`` (vertices, points)."""
+    need = n * dt.itemsize
+    if offset + need > len(data):
+        raise FileFormatError(path, None, f"truncated: the header declares {n} {what} of {dt.itemsize} bytes "
+                                          f"({need} bytes), the file has {max(len(data) - offset, 0)} bytes for them")
+    return np.frombuffer(data, dt, n, offset)
+
+
 def _ply_header(path, data):
     if not (data.startswith(b"ply\n") or data.startswith(b"ply\r\n")):
         raise FileFormatError(path, 1, "bad PLY header: the file must start with a line 'ply'")
@@ -258,12 +268,8 @@ def _read_ply(path, data, units):
         pos = offset
         for el in before:
             pos = _skip_binary_element(path, data, pos, el, endian)
-        dt = np.dtype([(p[0], endian + p[1]) for p in vertex["props"]])
-        need = n * dt.itemsize
-        if pos + need > len(data):
-            raise FileFormatError(path, None, f"truncated: the header declares {n} vertices of {dt.itemsize} bytes "
-                                              f"({need} bytes), the file has {max(len(data) - pos, 0)} bytes for them")
-        rec = np.frombuffer(data, dt, n, pos)
+        rec = _binary_records(path, data, np.dtype([(p[0], endian + p[1]) for p in vertex["props"]]), n, pos,
+                              "vertices")
         col = {name: rec[name] for name in names}
     xyz = np.stack([col["x"], col["y"], col["z"]], axis=1)
     cname = _confidence_name(names)
@@ -364,12 +370,8 @@ def _read_pcd(path, data, units):
                              else np.nan_to_num(table[:, k]).astype(np.uint64))
             k += c
     else:
-        dt = np.dtype([(name, typ) if c == 1 else (name, typ, (c,)) for name, typ, c in dtypes])
-        need = n * dt.itemsize
-        if offset + need > len(data):
-            raise FileFormatError(path, None, f"truncated: the header declares {n} points of {dt.itemsize} bytes "
-                                              f"({need} bytes), the file has {len(data) - offset} bytes for them")
-        rec = np.frombuffer(data, dt, n, offset)
+        rec = _binary_records(path, data, np.dtype([(name, typ) if c == 1 else (name, typ, (c,))
+                                                    for name, typ, c in dtypes]), n, offset, "points")
         col = {name: rec[name] for name in names}
         for name in ("rgb", "rgba"):
             if name in col and col[name].dtype == np.float32:

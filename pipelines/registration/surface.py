@@ -53,7 +53,7 @@ UNITS_RATIO = 30.0
 
 
 @dataclass
-class SurfaceResult:
+class SurfaceResult(geometry.PoseSigmas):
     """Result of :func:`register_surface`.
 
     T_cam_phantom: 4×4, p_cam = T @ p_mesh. covariance: 6×6 Cov([δt, δφ]) of T_cam_phantom
@@ -84,16 +84,6 @@ class SurfaceResult:
     n_agree: int
     runner_up_inlier_fraction: float
     fit: PhantomResult
-
-    @property
-    def std_translation_m(self):
-        """Per-axis σ (3,) of the translation, camera axes, m."""
-        return np.sqrt(np.clip(np.diag(self.covariance)[:3], 0, None))
-
-    @property
-    def std_rotation_rad(self):
-        """Per-axis σ (3,) of the rotation, camera axes, rad."""
-        return np.sqrt(np.clip(np.diag(self.covariance)[3:], 0, None))
 
     def summary(self):
         """One line for a person (mm, degrees, %)."""
