@@ -19,7 +19,7 @@ from pipelines.errors import AmbfppError, FileFormatError
 from pipelines.io import read_frames_csv, write_frames_csv
 from pipelines.refine import RefineError, RegionParams, View, refine_pose
 from pipelines.refine.refine_files import accuracy_vs_truth, add_chain_noise, refine_session
-from pipelines.refine.region import color_histograms, contour_lines, line_distributions
+from pipelines.refine.region import color_histograms, contour_lines, line_distributions, line_posteriors, rebuilt_rows
 from pipelines.session import read_session, write_session_yaml
 
 N_FRAMES = 14
@@ -78,13 +78,14 @@ def noisy_run(truth_session, tmp_path_factory):
 def test_noise_is_mostly_removed(noisy_run):
     """0.3 mm / 0.2° chain noise: refined errors well below the unrefined ones, masks closer to the truth.
     The drill is a surface of revolution: the rotation about its axis is the prior's (the noise's), so the
-    plain rotation error keeps that part. Measured here: translation 55 %, rotation 70 %, rotation without
-    the axis 58 %, IoU 0.82 → 0.98 (the issue's 50 % is not reached; see the README section)."""
+    plain rotation error keeps that part. Measured here: translation 50 %, rotation 58 %, rotation without
+    the axis 51 % (first version: 55 %, 70 %, 58 %), IoU 0.82 → 0.99 (the issue's 50 % is not reached for
+    the plain rotation; see the README section)."""
     res, before, after, _ = noisy_run
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
-    assert after["translation_mm"] <= 0.8 * before["translation_mm"]
-    assert after["rotation_deg"] <= 0.75 * before["rotation_deg"]
-    assert after["rotation_perp_deg"] <= 0.65 * before["rotation_perp_deg"]
+    assert after["translation_mm"] <= 0.6 * before["translation_mm"]
+    assert after["rotation_deg"] <= 0.68 * before["rotation_deg"]
+    assert after["rotation_perp_deg"] <= 0.6 * before["rotation_perp_deg"]
     assert after["iou"] > before["iou"] + 0.05 and after["iou"] > 0.97
 
 
@@ -219,6 +220,34 @@ def test_region_model_on_a_disc():
     assert np.linalg.norm(res.T[:2, 3] - T_true[:2, 3]) < 2e-5      # 20 µm = 0.14 px, from 0.36 mm
     assert res.covariance[0, 0] < 1e-2 * cov[0, 0]
     assert res.covariance[2, 2] > 10 * res.covariance[0, 0]      # depth from the disc's size only: weaker
+
+
+def test_deinterlaced_frames_are_read_on_their_kept_rows(truth_session, sample):
+    """The test session's frames are the deinterlacer's (keep top): detected as such, the raw interlaced frame and
+    a bottom-kept one are told apart; with the kept field given, the lines read the even rows only (a change of the
+    odd rows changes nothing) and agree with all rows where the image has no vertical detail."""
+    from pipelines.video.deinterlace import deinterlace
+    path, _ = truth_session
+    f = read_session(path).cameras["left"].files[0]
+    img = cv2.imread(str(f))
+    raw = cv2.imread(str(sample / "drilling" / "left" / f.name))
+    assert rebuilt_rows(img) == 0 and rebuilt_rows(raw) is None and rebuilt_rows(deinterlace(raw, "bottom")) == 1
+    assert rebuilt_rows(np.zeros((480, 640, 3), np.uint8)) is None          # flat: nothing to tell
+    rng = np.random.default_rng(1)
+    c = rng.uniform([50, 50], [590, 430], (40, 2))
+    nrm = rng.normal(size=(40, 2))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    t = np.arange(-6, 6.01, 0.5)
+    from pipelines.refine.region import ColorModel
+    lut = rng.uniform(0, 1, (1, 16 ** 3)).astype(np.float32)
+    model = ColorModel(np.zeros(16 ** 3), np.zeros(16 ** 3), lut, 16)
+    other = img.copy()
+    other[1::2] = 255 - other[1::2]
+    a = line_posteriors(img, model, c, nrm, t, field=0)
+    assert np.allclose(a, line_posteriors(other, model, c, nrm, t, field=0))
+    assert not np.allclose(line_posteriors(img, model, c, nrm, t), line_posteriors(other, model, c, nrm, t))
+    stripes = np.repeat(rng.integers(0, 256, (1, 640, 3), np.uint8), 480, axis=0)
+    assert np.allclose(line_posteriors(stripes, model, c, nrm, t, field=0), line_posteriors(stripes, model, c, nrm, t))
 
 
 def test_bad_inputs(truth_session, tmp_path):

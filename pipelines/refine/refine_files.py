@@ -43,7 +43,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import geometry
-from .region import RefineError, RegionParams, View, color_histograms, contour_lines, posterior_image, refine_pose
+from .region import (RefineError, RegionParams, View, color_histograms, contour_lines, posterior_image, rebuilt_rows,
+                     refine_pose)
 
 #: default prior: the chain noise the issue names (0.3 mm, 0.2° per axis)
 PRIOR_SIGMA_MM = 0.3
@@ -145,7 +146,7 @@ def _rect(masks, grow, W, H):
 
 def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIGMA_MM, prior_sigma_deg=PRIOR_SIGMA_DEG,
                    chain=None, smoothing=0.0, stereo=None, progress=True, params=None, backend="pyrender",
-                   frames=None) -> RefineResult:
+                   frames=None, lod_tolerance_px=None) -> RefineResult:
     """Refine the poses of ``objects`` (default: all) of a session against its frames.
 
     session_yaml: session.yaml (or its folder); out_dir: output folder (layout in the module
@@ -156,10 +157,12 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     True requires the stereo rig (RefineError without one), False refines each camera alone,
     None uses the rig when the session has one; params: :class:`RegionParams`; backend: the
     label renderer's; frames: frame indices to refine (default all; the others keep the chain's
-    poses). Returns :class:`RefineResult`.
+    poses); lod_tolerance_px: the label renderer's level-of-detail tolerance (None: the labels'
+    :data:`pipelines.render.labels.LOD_TOLERANCE_PX`; 0: always the full meshes; on the sample
+    session both give the same drill silhouettes, 0 is slower). Returns :class:`RefineResult`.
     """
     from ..io import atomic_write, write_tum
-    from ..render.labels import LabelRenderer, cached_camera_plan, check_inputs
+    from ..render.labels import LOD_TOLERANCE_PX, LabelRenderer, cached_camera_plan, check_inputs
     from ..session import read_session, write_session_yaml
     t_start = time.perf_counter()
     params = params or RegionParams()
@@ -184,7 +187,8 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
         T_cam_ref = {k: np.eye(4) for k in session.cameras}
     cov_prior = prior_covariance(prior_sigma_mm, prior_sigma_deg, chain)
     meshes = check_inputs(session)                       # frames exist and have the camera's size; meshes read
-    renderer = LabelRenderer.from_session(session, backend, meshes=meshes)
+    renderer = LabelRenderer.from_session(session, backend, meshes=meshes,
+                                          lod_tolerance_px=LOD_TOLERANCE_PX if lod_tolerance_px is None else lod_tolerance_px)
     plans = {k: cached_camera_plan(c.model, c.rectified).result() for k, c in session.cameras.items()}
     Rimg = {}
     for k, p in plans.items():
@@ -276,7 +280,8 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
         return row
     t0 = time.perf_counter()
     T_ref_cam = {k: T_cam_ref[k] for k in grp}
-    views = [View(images[k], plans[k].K, plans[k].dist, Rimg[k] @ T_ref_cam[k], k) for k in grp]
+    views = [View(images[k], plans[k].K, plans[k].dist, Rimg[k] @ T_ref_cam[k], k, rebuilt_rows(images[k]) if
+                  params.kept_rows_only else None) for k in grp]
     cache = {}
 
     def render(T):

@@ -36,8 +36,8 @@ Per view and object:
    views at once (view v sees the object at T_v_ref T_ref_obj), δ₀ being the current deviation
    from the prior. π is OpenCV's projection (``cv2.projectPoints``, its Jacobian included), so
    distortion and rectification are those of the labels. Scales go coarse to fine (one Newton
-   step each, as SRT3D's default schedule 5, 2, 2, 1), and the contour is rendered again
-   between groups of scales. k ≥ 1 is the a-posteriori variance factor (the lines' reduced χ²
+   step each, after SRT3D's default schedule 5, 2, 2, 1; here 4, 2 | 2, 1, 1 | 1, 1), and the
+   contour is rendered again between groups of scales. k ≥ 1 is the a-posteriori variance factor (the lines' reduced χ²
    at the final pose, SRT3D's pixel independence being optimistic), so the covariance
    (Jᵀ W J / k + Σ_p⁻¹)⁻¹ grows when the image fits worse than its model says.
 5. **Decision** (:func:`decide`). The refined pose is kept only if the image agrees with the
@@ -69,12 +69,12 @@ class RefineError(AmbfppError):
 class RegionParams:
     """Parameters of the region model and the optimiser (pixel units unless named)."""
 
-    n_lines: int = 150                 # correspondence lines per view (about)
+    n_lines: int = 300                 # correspondence lines per view (about)
     function_length: int = 8           # segments of the smoothed step (SRT3D default 8)
     distribution_length: int = 12      # candidate contour positions per line (SRT3D default 12)
     amplitude: float = 0.36            # α of the smoothed step (SRT3D default 0.36)
-    slope: float = 0.0                 # s of the smoothed step, segments (SRT3D default 0: sharp)
-    schedule: tuple = ((4, 2), (2, 1, 1))   # scales per render: render, steps at 4 and 2 px, render, …
+    slope: float = 1.0                 # s of the smoothed step, segments (SRT3D default 0: sharp; the frames' edges are blurred)
+    schedule: tuple = ((4, 2), (2, 1, 1), (1, 1))   # scales per render: render, steps at 4 and 2 px, render, …
     bins: int = 16                     # histogram bins per colour channel (a power of 2, ≤ 64)
     skip_px: float = 2.0               # line pixels next to the contour left out of the histograms
     band_px: float = 18.0              # line pixels used for the histograms, each side
@@ -88,6 +88,7 @@ class RegionParams:
     min_contrast: float = 0.5          # mean over lines of p_f(inside) − p_f(outside): below, kept
     min_good_share: float = 0.8        # share of lines with contrast ≥ 0.5: below, kept
     max_variance_factor: float = 25.0  # reduced χ² of the lines above this: kept (model broken)
+    kept_rows_only: bool = True        # deinterlaced frames (rebuilt_rows): lines read the kept field's rows only
 
     def __post_init__(self):
         if self.bins not in (2, 4, 8, 16, 32, 64):
@@ -105,13 +106,16 @@ class View:
     """One camera's image of the object: ``image`` (H, W, 3) uint8 BGR; ``K`` (3, 3), ``dist``
     (n,) of the labelled image (what ``cv2.projectPoints`` takes); ``T_view_ref`` (4, 4): the
     reference frame (the frame of the refined pose, e.g. the left camera) in this view's
-    labelled-image frame (rectification rotation included); ``name`` for messages."""
+    labelled-image frame (rectification rotation included); ``name`` for messages; ``field``:
+    None, or 0 / 1 when the image is a deinterlaced frame that kept its even / odd rows (the
+    other rows interpolated): the lines then read the kept rows only (:func:`line_posteriors`)."""
 
     image: np.ndarray
     K: np.ndarray
     dist: np.ndarray
     T_view_ref: np.ndarray
     name: str = ""
+    field: int = None
 
 
 @dataclass
@@ -168,7 +172,7 @@ class RefineOutcome:
 
 
 # --------------------------------------------------------------------------- lines
-def contour_lines(ids, depth, obj_id, K, dist, n_lines=150, border_px=4, blur_px=1.2, occluder_tol_m=1e-3):
+def contour_lines(ids, depth, obj_id, K, dist, n_lines=300, border_px=4, blur_px=1.2, occluder_tol_m=1e-3):
     """Correspondence lines of one object in one rendered view.
 
     ids: (H, W) uint16 instance mask (0 = background); depth: (H, W) float32 z-depth (m, 0 where
@@ -228,6 +232,25 @@ def contour_lines(ids, depth, obj_id, K, dist, n_lines=150, border_px=4, blur_px
     xn = cv2.undistortPoints(c.reshape(-1, 1, 2).astype(np.float64), K, dist).reshape(-1, 2)
     X = np.column_stack([xn * z[:, None], z])
     return Lines(c, n, X)
+
+
+def rebuilt_rows(image) -> int:
+    """Which rows of ``image`` (H, W[, C]) are a deinterlacer's rebuilt lines: 1 when every odd
+    interior row is the rounded mean of the even rows above and below it (the bottom field was
+    rebuilt from the top one, as :func:`pipelines.video.deinterlace.deinterlace` with keep='top'
+    does), 0 when every even interior row is that of the odd rows, else None. Returns the kept
+    field as :class:`View` takes it (0: even rows kept) or None."""
+    a = np.asarray(image)
+    if a.ndim < 2 or a.shape[0] < 6:
+        return None
+    f = a.astype(np.float64)
+    for kept in (0, 1):
+        mid = f[kept + 1:-1:2]
+        n = len(mid)
+        guess = np.rint(0.5 * (f[kept:kept + 2 * n:2] + f[kept + 2:kept + 2 + 2 * n:2]))
+        if n and np.array_equal(mid, guess) and not np.array_equal(f[kept::2][:n], mid):
+            return kept
+    return None
 
 
 def _histogram_index(pixels, bins):
@@ -322,20 +345,30 @@ def posterior_image(image, h_f, h_b, bins=16, roi=None):
     return P
 
 
-def line_posteriors(image, model, centers, normals, t):
+def line_posteriors(image, model, centers, normals, t, field=None):
     """p_f (n, len(t)) along lines: at centres (n, 2) + t · normals (n, 2), bilinear between the
     four pixels around each sample, each pixel's p_f from its line's local table
-    (:class:`ColorModel`); 0.5 outside the image."""
+    (:class:`ColorModel`); 0.5 outside the image. field: None (every row is a camera row), or 0 / 1
+    for a deinterlaced frame that kept the even / odd rows: only those rows are read, and p_f is
+    interpolated between them (the rebuilt rows' colours are mixtures of their neighbours', and a
+    mixed colour's p_f is not the mix of theirs)."""
     H, W = image.shape[:2]
     n = len(centers)
     pos = centers[:, None, :] + normals[:, None, :] * t[None, :, None]
     x0 = np.floor(pos[..., 0]).astype(np.int64)
-    y0 = np.floor(pos[..., 1]).astype(np.int64)
-    fx, fy = pos[..., 0] - x0, pos[..., 1] - y0
+    fx = pos[..., 0] - x0
+    if field is None:
+        y0 = np.floor(pos[..., 1]).astype(np.int64)
+        fy, ystep = pos[..., 1] - y0, 1
+    else:
+        yf = (pos[..., 1] - field) / 2.0
+        j0 = np.floor(yf)
+        fy, ystep = yf - j0, 2
+        y0 = (2 * j0 + field).astype(np.int64)
     rows = np.arange(n)[:, None]
     out = np.zeros(pos.shape[:2])
     for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        x, y = x0 + dx, y0 + dy
+        x, y = x0 + dx, y0 + dy * ystep
         inside = (x >= 0) & (x < W) & (y >= 0) & (y < H)
         b = _histogram_index(image[np.clip(y, 0, H - 1), np.clip(x, 0, W - 1)], model.bins)
         out += w * np.where(inside, model.local[rows, b] if model.local.shape[0] == n else model.local[0][b], 0.5)
@@ -352,7 +385,7 @@ def step_function(params):
     return hf, 1.0 - hf
 
 
-def line_distributions(image, model, lines, scale, params):
+def line_distributions(image, model, lines, scale, params, field=None):
     """Posterior over the contour's position along each line, at one scale.
 
     image: (H, W, 3) uint8; model: its :class:`ColorModel`; lines: :class:`Lines` (centre and
@@ -364,6 +397,7 @@ def line_distributions(image, model, lines, scale, params):
     Π_m [h_f(x_m) P_f(i + m) + h_b(x_m) P_b(i + m)] over the F segments around it (SRT3D,
     Stoiber et al., IJCV 2022). Returns :class:`LineStats` (mean and variance in px, px²; the
     variance at least SRT3D's floor 1 / (2 atanh(2α)²) segments²; contrast from the samples).
+    field: the kept rows of a deinterlaced frame (:func:`line_posteriors`), None for all rows.
     """
     n = len(lines)
     F, D = params.function_length, params.distribution_length
@@ -373,7 +407,7 @@ def line_distributions(image, model, lines, scale, params):
         z = np.zeros(0)
         return LineStats(z, z.copy(), z.copy())
     t = np.arange(N) + 0.5 - N / 2.0
-    pf = np.clip(line_posteriors(image, model, lines.center, lines.normal, t), 1e-3, 1 - 1e-3)
+    pf = np.clip(line_posteriors(image, model, lines.center, lines.normal, t, field), 1e-3, 1 - 1e-3)
     lr = (np.log(pf) - np.log1p(-pf)).reshape(n, M, scale).sum(axis=2)
     Pf = 1.0 / (1.0 + np.exp(-np.clip(lr, -50, 50)))
     hf, hb = step_function(params)
@@ -439,7 +473,7 @@ def _stats_at(state, T, scale, params):
     :class:`LineStats` at ``scale``."""
     uv, J = _line_jacobian(state.view, T, state.X_obj, state.lines.normal)
     moved = Lines(uv, state.lines.normal, state.lines.point)
-    return uv, J, line_distributions(state.view.image, state.model, moved, scale, params)
+    return uv, J, line_distributions(state.view.image, state.model, moved, scale, params, state.view.field)
 
 
 def refine_pose(views, T_prior, cov_prior, render, obj_id, params=None):
