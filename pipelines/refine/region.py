@@ -30,6 +30,11 @@ Per view and object:
    for s = 0). The discrete posterior over ``distribution_length`` positions gives a mean offset
    μ (px, along the outward normal) and a variance σ² (px², at least SRT3D's floor
    1 / (2 atanh(2α)²) segments²).
+   At scale 1 (``edge``), each line's μ is replaced by the sub-pixel position of the image's
+   colour edge along it (:func:`edge_offsets`, RAPiD's moving-edge search), where one is found
+   within ``edge_max_jump_px`` of μ: a histogram classifier's posterior moves by 0.1–0.5 px with the
+   colours' overlap (dark nose cone on the drape, bur on bone); the maximum of a symmetrically
+   blurred edge's gradient does not. The coarse scales keep the region posterior (its basin).
 4. **Newton step** (:func:`refine_pose`). The twist δ = [δt, δφ] of the reference pose
    T_ref_obj (:mod:`pipelines.geometry` perturbation: left, decoupled, reference-camera axes)
    minimises ½ Σ_lines (nᵀ(π(X(δ)) − c) − μ)² / (k σ²) + ½ (δ + δ₀)ᵀ Σ_p⁻¹ (δ + δ₀) over all
@@ -89,6 +94,13 @@ class RegionParams:
     min_good_share: float = 0.8        # share of lines with contrast ≥ 0.5: below, kept
     max_variance_factor: float = 25.0  # reduced χ² of the lines above this: kept (model broken)
     kept_rows_only: bool = True        # deinterlaced frames (rebuilt_rows): lines read the kept field's rows only
+    edge: bool = True                  # scale-1 steps: the contour's offset from the image's colour edge (edge_offsets)
+    edge_sigma_px: float = 0.7         # σ of the Gaussian that smooths the edge profile's derivative
+    edge_search_px: float = 3.0        # the edge is searched this far either side of the projected contour
+    edge_plateau_px: float = 3.0       # the fg / bg colours are the line's means beyond this distance …
+    edge_band_px: float = 8.0          # … up to this one (within the object / background run)
+    edge_min_contrast: float = 12.0    # fg − bg colour distance (BGR levels) below which a line keeps the region mean
+    edge_max_jump_px: float = 1.5      # an edge farther from the region mean is another edge: region mean kept
 
     def __post_init__(self):
         if self.bins not in (2, 4, 8, 16, 32, 64):
@@ -99,6 +111,8 @@ class RegionParams:
             raise RefineError(f"amplitude: expected 0 < α < 0.5, got {self.amplitude}")
         if not self.schedule or any(not g or any(int(s) < 1 for s in g) for g in self.schedule):
             raise RefineError(f"schedule: expected groups of scales ≥ 1, got {self.schedule}")
+        if not (self.edge_sigma_px > 0 and self.edge_search_px > 0 and 0 < self.edge_plateau_px < self.edge_band_px):
+            raise RefineError("edge: expected edge_sigma_px, edge_search_px > 0 and 0 < edge_plateau_px < edge_band_px")
 
 
 @dataclass
@@ -425,6 +439,66 @@ def line_distributions(image, model, lines, scale, params, field=None):
     return LineStats(mean, np.maximum(var, floor), contrast)
 
 
+def edge_offsets(image, lines, params, field=None):
+    """Sub-pixel offset of the image's object/background colour edge along each line.
+
+    image: (H, W, 3) uint8 (or float32); lines: :class:`Lines` (centre, outward unit normal;
+    ``inside`` / ``outside`` object / background run lengths in px, as :func:`color_histograms`
+    sets them); params: :class:`RegionParams` (``edge_*``); field: the kept rows of a
+    deinterlaced frame (read alone, bilinear between them), None for all rows. Returns (offset
+    (n,) px along the outward normal, valid (n,) bool).
+
+    Method: the moving-edge search along the contour normal of RAPiD (Harris & Stennett, "RAPiD -
+    a video rate object tracker", BMVC 1990; Drummond & Cipolla, TPAMI 24(7), 2002), with the
+    colour profile c(t) sampled every 0.5 px and projected on the line's own fg − bg colour
+    difference d = c̄_in − c̄_out (means over ``edge_plateau_px`` … ``edge_band_px`` each side):
+    a(t) = (c(t) − c̄_out)·d / |d|² (1 inside, 0 outside). The edge is the maximum of −a′(t),
+    Gaussian-smoothed (σ ``edge_sigma_px``), nearest the centre within ±``edge_search_px`` among
+    the maxima at least half the largest one, refined by a parabola through the three samples
+    around it. A symmetric blur leaves the maximum on the edge, where a colour classifier's
+    contour posterior moves with the colours' overlap. Lines whose fg and bg colours differ by
+    less than ``edge_min_contrast`` or without a maximum are not valid.
+    """
+    import cv2
+    from scipy.ndimage import gaussian_filter1d
+    n = len(lines)
+    if n == 0:
+        return np.zeros(0), np.zeros(0, bool)
+    dt = 0.5
+    R, T0, Wd = params.edge_band_px, params.edge_plateau_px, params.edge_search_px
+    t = np.arange(-R - dt, R + dt + 1e-9, dt)
+    pos = lines.center[:, None, :] + lines.normal[:, None, :] * t[None, :, None]
+    img = image if image.dtype == np.float32 else image.astype(np.float32)
+    mx, my = pos[..., 0].astype(np.float32), pos[..., 1].astype(np.float32)
+    if field is not None:
+        img, my = img[field::2], ((pos[..., 1] - field) / 2.0).astype(np.float32)
+    c = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    ins = np.minimum(lines.inside, R)[:, None] if lines.inside is not None else R
+    out = np.minimum(lines.outside, R)[:, None] if lines.outside is not None else R
+    w_in = ((t <= -T0) & (t >= -ins)).astype(np.float64)
+    w_out = ((t >= T0) & (t <= out)).astype(np.float64)
+    ok = (w_in.sum(axis=1) > 0) & (w_out.sum(axis=1) > 0)
+    c_in = np.einsum("nt,ntc->nc", w_in, c) / np.maximum(w_in.sum(axis=1), 1)[:, None]
+    c_out = np.einsum("nt,ntc->nc", w_out, c) / np.maximum(w_out.sum(axis=1), 1)[:, None]
+    d = c_in - c_out
+    d2 = (d * d).sum(axis=1)
+    ok &= d2 >= params.edge_min_contrast ** 2
+    a = np.einsum("ntc,nc->nt", c - c_out[:, None, :], d) / np.maximum(d2, 1e-9)[:, None]
+    g = gaussian_filter1d(-np.gradient(a, dt, axis=1), params.edge_sigma_px / dt, axis=1, mode="nearest")
+    k = np.arange(1, len(t) - 1)
+    peak = (g[:, k] > g[:, k - 1]) & (g[:, k] >= g[:, k + 1]) & (np.abs(t[k]) <= Wd)[None, :]
+    gk = np.where(peak, g[:, k], -np.inf)
+    peak &= gk >= 0.5 * gk.max(axis=1, keepdims=True)
+    peak &= g[:, k] > 0
+    ok &= peak.any(axis=1)
+    j = k[np.argmin(np.where(peak, np.abs(t[k])[None, :], np.inf), axis=1)]
+    rows = np.arange(n)
+    gm, g0, gp = g[rows, j - 1], g[rows, j], g[rows, j + 1]
+    den = gm - 2 * g0 + gp
+    off = np.where(den < 0, 0.5 * (gm - gp) / np.where(den < 0, den, -1.0), 0.0)
+    return t[j] + np.clip(off, -0.5, 0.5) * dt, ok
+
+
 # --------------------------------------------------------------------------- optimiser
 def _project(view, X_ref):
     """Pixels (n, 2) of reference-frame points X_ref (n, 3) in ``view`` and d(uv)/d(X_view) (n, 2, 3)."""
@@ -452,6 +526,7 @@ class _ViewState:
     lines: Lines
     X_obj: np.ndarray
     model: ColorModel
+    image_f: np.ndarray = None
 
 
 def _prepare(view, T, ids, depth, obj_id, params):
@@ -465,15 +540,20 @@ def _prepare(view, T, ids, depth, obj_id, params):
     T_view_obj = view.T_view_ref @ T
     X_obj = geometry.transform_points(geometry.invert_transform(T_view_obj), lines.point) if len(lines) else \
         np.zeros((0, 3))
-    return _ViewState(view, lines, X_obj, model)
+    return _ViewState(view, lines, X_obj, model, view.image.astype(np.float32) if params.edge else None)
 
 
 def _stats_at(state, T, scale, params):
     """Line centres re-projected at pose T, the Jacobian of their offsets, and the lines'
     :class:`LineStats` at ``scale``."""
     uv, J = _line_jacobian(state.view, T, state.X_obj, state.lines.normal)
-    moved = Lines(uv, state.lines.normal, state.lines.point)
-    return uv, J, line_distributions(state.view.image, state.model, moved, scale, params, state.view.field)
+    moved = Lines(uv, state.lines.normal, state.lines.point, state.lines.inside, state.lines.outside)
+    st = line_distributions(state.view.image, state.model, moved, scale, params, state.view.field)
+    if params.edge and scale == 1:
+        e, ok = edge_offsets(state.image_f, moved, params, state.view.field)
+        ok &= np.abs(e - st.mean) <= params.edge_max_jump_px
+        st.mean = np.where(ok, e, st.mean)
+    return uv, J, st
 
 
 def refine_pose(views, T_prior, cov_prior, render, obj_id, params=None):
