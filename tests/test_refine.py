@@ -77,15 +77,15 @@ def noisy_run(truth_session, tmp_path_factory):
 
 
 def test_noise_is_mostly_removed(noisy_run):
-    """0.3 mm / 0.2° chain noise: refined errors well below the unrefined ones, masks closer to the truth.
-    The drill is a surface of revolution: the rotation about its axis is the prior's (the noise's), so the
-    plain rotation error keeps that part. Measured here: translation 41 %, rotation 53 %, rotation without
-    the axis 37 %, IoU 0.82 → 0.994 (region means only: 50 %, 58 %, 51 %; first version: 55 %, 70 %, 58 %;
-    the issue's 50 % is not reached for the plain rotation; see the README section)."""
+    """0.3 mm / 0.2° chain noise: refined errors at most half the unrefined ones (issue 17), masks closer
+    to the truth. The drill is a surface of revolution: the image does not see the rotation about its
+    axis, which only the temporal fit along that direction (smooth_unobserved) reduces. Measured here:
+    translation 41 %, rotation 45 %, rotation without the axis 37 %, IoU 0.82 → 0.994 (without the
+    temporal fit: rotation 53 %)."""
     res, before, after, _ = noisy_run
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
     assert after["translation_mm"] <= 0.5 * before["translation_mm"]
-    assert after["rotation_deg"] <= 0.6 * before["rotation_deg"]
+    assert after["rotation_deg"] <= 0.5 * before["rotation_deg"]
     assert after["rotation_perp_deg"] <= 0.45 * before["rotation_perp_deg"]
     assert after["iou"] > before["iou"] + 0.05 and after["iou"] > 0.98
 
@@ -104,10 +104,13 @@ def test_outputs_read_back(noisy_run):
     cov = np.load(res.out_dir / "covariance" / "left_drill.npy")
     assert cov.shape == (len(L), 6, 6) and np.all(np.linalg.eigvalsh(cov[ok]) > 0)
     prior = np.diag([3e-4 ** 2] * 3 + [np.radians(0.2) ** 2] * 3)
-    # the image observes everything but the rotation about the drill's axis: posterior < prior there only
+    # the image observes everything but the rotation about the drill's axis, which the prior alone
+    # holds: at the first and last two frames the posterior keeps the prior's variance there; between
+    # them the quadratic fit over ±4 frames (smooth_unobserved) divides it by its factor (≥ 5 frames)
     axis = L[ok][:, :3, 2]
     var_axis = np.einsum("ni,nij,nj->n", axis, cov[ok][:, 3:, 3:], axis)
-    assert np.all(var_axis > 0.8 * prior[3, 3])
+    assert np.all(var_axis[[0, -1]] > 0.8 * prior[3, 3])
+    assert np.all(var_axis[2:-2] < 0.5 * prior[3, 3]) and np.all(var_axis > 0.1 * prior[3, 3])
     assert np.all(np.trace(cov[ok][:, :3, :3], axis1=1, axis2=2) < 0.6 * np.trace(prior[:3, :3]))
     rows = list(csv.DictReader(open(res.out_dir / "refine.csv")))
     assert len(rows) == len(L) and {r["status"] for r in rows} <= {"refined", "kept", "absent"}
@@ -304,3 +307,36 @@ def test_cli(truth_session, tmp_path, capsys):
     rc = main(["refine", str(path), "--out", str(tmp_path / "o3"), "--chain", str(tmp_path / "nope.yaml"),
                "--no-progress"])
     assert rc == 2 and "nope.yaml" in capsys.readouterr().err
+
+
+def test_the_temporal_fit_acts_only_where_the_image_saw_nothing():
+    """smooth_unobserved on a drill rolling about its axis with constant angular acceleration: the
+    roll's per-frame noise (the only unobserved direction of the posterior) falls by about the
+    Savitzky–Golay factor, the other directions and a frame without neighbours on both sides stay
+    as they were, and a posterior that saw everything leaves every pose alone."""
+    from pipelines.refine.refine_files import smooth_unobserved
+    rng = np.random.default_rng(11)
+    n = 40
+    frames = np.arange(n)
+    roll = np.radians(0.5 * frames + 0.02 * frames ** 2)              # about the object's z axis
+    R0 = geometry.so3_exp([0.4, -0.3, 0.2])
+    truth = np.array([geometry.make_transform(R0 @ geometry.so3_exp([0, 0, r]), [0.01 * k, 0.0, 0.25])
+                      for k, r in enumerate(roll)])
+    prior = np.diag([3e-4 ** 2] * 3 + [np.radians(0.2) ** 2] * 3)
+    noisy, covs = [], []
+    for T in truth:
+        a = T[:3, 2]
+        noisy.append(geometry.perturb(T, np.r_[0, 0, 0, a * rng.normal(0, np.radians(0.2))]))
+        C = np.diag([1e-5 ** 2] * 3 + [np.radians(0.005) ** 2] * 3)
+        C[3:, 3:] += np.radians(0.2) ** 2 * np.outer(a, a)                # unobserved along the axis
+        covs.append(C)
+    noisy, covs = np.array(noisy), np.array(covs)
+    T2, C2 = smooth_unobserved(frames, noisy, covs, prior, 4)
+    err = lambda T: np.degrees(geometry.pose_error(T, truth)[1])       # noqa: E731
+    assert np.median(err(T2)[4:-4]) < 0.6 * np.median(err(noisy)[4:-4])
+    assert np.array_equal(T2[0], noisy[0]) and np.allclose(T2[:, :3, 3], noisy[:, :3, 3], atol=1e-12)
+    a = truth[20, :3, 2]
+    assert a @ C2[20, 3:, 3:] @ a < 0.5 * (a @ covs[20, 3:, 3:] @ a)
+    seen = np.repeat(np.diag([1e-5 ** 2] * 3 + [np.radians(0.005) ** 2] * 3)[None], n, axis=0)
+    T3, C3 = smooth_unobserved(frames, noisy, seen, prior, 4)
+    assert np.array_equal(T3, noisy) and np.array_equal(C3, seen)

@@ -49,6 +49,10 @@ from .region import (RefineError, RegionParams, View, color_histograms, contour_
 #: default prior: the chain noise the issue names (0.3 mm, 0.2° per axis)
 PRIOR_SIGMA_MM = 0.3
 PRIOR_SIGMA_DEG = 0.2
+#: smooth_unobserved: half-width (frames) of the temporal average along unobserved directions, and
+#: the whitened posterior variance above which a direction counts as unobserved
+UNOBSERVED_WINDOW = 4
+UNOBSERVED_RATIO = 0.95
 
 
 @dataclass
@@ -146,7 +150,7 @@ def _rect(masks, grow, W, H):
 
 def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIGMA_MM, prior_sigma_deg=PRIOR_SIGMA_DEG,
                    chain=None, smoothing=0.0, stereo=None, progress=True, params=None, backend="pyrender",
-                   frames=None, lod_tolerance_px=None) -> RefineResult:
+                   frames=None, lod_tolerance_px=None, unobserved_window=UNOBSERVED_WINDOW) -> RefineResult:
     """Refine the poses of ``objects`` (default: all) of a session against its frames.
 
     session_yaml: session.yaml (or its folder); out_dir: output folder (layout in the module
@@ -159,7 +163,9 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     label renderer's; frames: frame indices to refine (default all; the others keep the chain's
     poses); lod_tolerance_px: the label renderer's level-of-detail tolerance (None: the labels'
     :data:`pipelines.render.labels.LOD_TOLERANCE_PX`; 0: always the full meshes; on the sample
-    session both give the same drill silhouettes, 0 is slower). Returns :class:`RefineResult`.
+    session both give the same drill silhouettes, 0 is slower); unobserved_window: half-width
+    (frames) of the temporal average taken along the directions the image does not see
+    (:func:`smooth_unobserved`; 0: none). Returns :class:`RefineResult`.
     """
     from ..io import atomic_write, write_tum
     from ..render.labels import LOD_TOLERANCE_PX, LabelRenderer, cached_camera_plan, check_inputs
@@ -227,6 +233,22 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
         renderer.close()
     if smoothing and smoothing > 0:
         _smooth(rows, corrections, poses, session, groups, T_cam_ref, float(smoothing))
+    if unobserved_window:
+        for grp in groups:
+            for obj in objects:
+                keys = sorted(i for (g, o, i) in corrections if g == grp and o == obj)
+                if not keys:
+                    continue
+                T = np.array([T_cam_ref[grp[0]] @ poses[grp[0]][obj][i] for i in keys])
+                C = np.array([corrections[(grp, obj, i)][1] for i in keys])
+                T2, C2 = smooth_unobserved(np.array(keys), T, C, cov_prior, int(unobserved_window))
+                B = np.zeros((6, 6))
+                for n, i in enumerate(keys):
+                    for k in grp:
+                        R = T_cam_ref[k][:3, :3]
+                        poses[k][obj][i] = T_cam_ref[k] @ T2[n]
+                        B[:3, :3], B[3:, 3:] = R, R
+                        covs[k][obj][i] = B @ C2[n] @ B.T
     # ---- write the refined session
     out.mkdir(parents=True, exist_ok=True)
     (out / "poses").mkdir(exist_ok=True)
@@ -330,6 +352,49 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
             B[:3, :3], B[3:, 3:] = R, R
             covs[k][obj][i] = B @ res.covariance @ B.T
     return row
+
+
+def smooth_unobserved(frames: np.ndarray, T: np.ndarray, cov: np.ndarray, cov_prior: np.ndarray, window: int,
+                      seen_ratio: float = UNOBSERVED_RATIO):
+    """Average each refined pose over its neighbours in time along the directions its image did
+    not measure, leaving the measured ones as refined.
+
+    frames (F,) increasing frame indices; T (F, 4, 4) refined poses T_cam_obj (m); cov (F, 6, 6)
+    their posterior covariances and cov_prior (6, 6) the prior's (pipelines.geometry
+    perturbation: [δt, δφ], camera frame, decoupled — a rotation about the object's own origin has
+    no translation part); window: the half-width in frames. Per frame, the directions whose
+    posterior variance, whitened by the prior, is still above ``seen_ratio`` of the prior's are
+    the unobserved ones (for a surface of revolution: the rotation about its axis). Their
+    component of δ_j = pose_delta(T_j, T_i) over the frames j = i + m present within ±window
+    (at least 5, on both sides) is fitted by a quadratic in m (a Savitzky–Golay smoother of
+    degree 2: a motion of constant angular acceleration passes unchanged), and its value at m = 0
+    is applied to T_i; the variance along those directions scales by the fit's factor for that
+    value (independent per-frame chain noise). The smoother acts only in the null space of the
+    image term, which the prior alone held.
+    Returns (T', cov') of the same shapes.
+    """
+    T_out, C_out = np.array(T, dtype=np.float64), np.array(cov, dtype=np.float64)
+    L = np.linalg.cholesky(cov_prior)
+    L_inv = np.linalg.inv(L)
+    pos = {int(f): n for n, f in enumerate(frames)}
+    for n, f in enumerate(frames):
+        lam, V = np.linalg.eigh(L_inv @ cov[n] @ L_inv.T)
+        Vu = V[:, lam > seen_ratio]
+        if Vu.shape[1] == 0:
+            continue
+        m = np.array([k for k in range(-window, window + 1) if int(f) + k in pos], dtype=np.float64)
+        if len(m) < 5 or m.min() >= 0 or m.max() <= 0:
+            continue                                       # a quadratic needs neighbours on both sides
+        js = [pos[int(f) + int(k)] for k in m]
+        P = L @ Vu @ Vu.T @ L_inv                          # projector onto the unobserved directions
+        z = geometry.pose_delta(T[js], T[n]) @ P.T         # (M, 6), 0 at m = 0
+        A = np.column_stack([np.ones_like(m), m, m * m])
+        AtA_inv = np.linalg.inv(A.T @ A)
+        coef = AtA_inv @ A.T @ z                           # local quadratic in time (Savitzky–Golay)
+        T_out[n] = geometry.perturb(T[n], coef[0])
+        lam2 = np.where(lam > seen_ratio, lam * AtA_inv[0, 0], lam)
+        C_out[n] = L @ V @ np.diag(lam2) @ V.T @ L.T
+    return T_out, C_out
 
 
 def _smooth(rows, corrections, poses, session, groups, T_cam_ref, sigma):
