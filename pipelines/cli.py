@@ -470,7 +470,6 @@ def build_parser():
     su.add_argument("-o", "--output", required=True, help="transform YAML T_cam_phantom to write")
     su.set_defaults(func=_register_surface)
 
-    from .camera.stereo_surface import COMBINE, MODES
     ss = rsub.add_parser("stereo-surface", help="stereo images to a point cloud (left camera frame) by SGBM with a "
                          "left-right check and sub-pixel refinement")
     ss.add_argument("left", help="left image, folder of images or frames CSV (several frames: one static scene)")
@@ -484,8 +483,8 @@ def build_parser():
                     "a coarse pass finds the range)")
     ss.add_argument("--max-depth-mm", type=_positive, help="farthest depth searched, mm")
     ss.add_argument("--block-size", type=_int_in(3, 21), default=5, help="SGBM block side, odd px (default 5)")
-    ss.add_argument("--mode", choices=list(MODES), default="3way", help="SGBM mode (default 3way; hh: 8 paths)")
-    ss.add_argument("--combine", choices=list(COMBINE), default="median", help="several frames: median of the "
+    ss.add_argument("--mode", default="3way", help="SGBM mode: 3way (default), hh (8 paths) or sgbm")
+    ss.add_argument("--combine", default="median", help="several frames: median of the "
                     "per-frame disparities (default) or mean_image (average the images, match once)")
     ss.add_argument("--lr-max-diff-px", type=_positive, default=1.0, help="left-right check tolerance (default 1 px)")
     ss.add_argument("--no-lr-check", action="store_true", help="keep pixels that fail the left-right check")

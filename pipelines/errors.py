@@ -58,3 +58,8 @@ class DatasetError(AmbfppError):
 class VideoError(AmbfppError):
     """Video input that cannot be read or processed (unreadable frames, fields of different
     shapes, a bag without the image topic asked for)."""
+
+
+class RefineError(AmbfppError):
+    """Input that cannot be refined as asked (unknown object, no stereo rig for a stereo request,
+    missing frames, a prior that is not a covariance)."""

@@ -253,6 +253,17 @@ def average_quaternions(q_xyzw, weights=None):
     return avg if avg[3] >= 0 else -avg
 
 
+def mean_pose(T):
+    """Mean of rigid transforms (N, 4, 4): arithmetic mean translation and the quaternion mean
+    rotation (:func:`average_quaternions`, Markley et al. 2007). Returns (T_mean (4, 4), max
+    translation deviation m, max rotation deviation rad)."""
+    T = np.asarray(T, dtype=np.float64)
+    t, q = transform_to_pose(T)
+    T_mean = pose_to_transform(t.mean(axis=0), average_quaternions(q))
+    dt, dr = pose_error(T, T_mean)
+    return T_mean, float(dt.max()), float(dr.max())
+
+
 def slerp_quaternions(q0_xyzw, q1_xyzw, u):
     """Spherical linear interpolation from q0 (u = 0) to q1 (u = 1) along the shorter arc.
 

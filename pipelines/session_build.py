@@ -109,17 +109,6 @@ class BuiltSession:
         return "\n".join(lines)
 
 
-def mean_pose(T):
-    """Mean of rigid transforms (N, 4, 4): arithmetic mean translation and the quaternion mean
-    rotation (:func:`pipelines.geometry.average_quaternions`, Markley et al. 2007). Returns
-    (T_mean (4, 4), max translation deviation m, max rotation deviation rad)."""
-    T = np.asarray(T, dtype=np.float64)
-    t, q = geometry.transform_to_pose(T)
-    T_mean = geometry.pose_to_transform(t.mean(axis=0), geometry.average_quaternions(q))
-    dt, dr = geometry.pose_error(T, T_mean)
-    return T_mean, float(dt.max()), float(dr.max())
-
-
 def _poses_at(track_path, frame_times, offset_s, max_gap_s, frames_path):
     """(ok (F,) bool, T (F, 4, 4) NaN where not ok) of a tracker TUM at frame times + offset.
     Raises SyncError naming the TUM when it pairs with no frame at all."""
@@ -188,7 +177,7 @@ def build_session(spec_path, out_dir):
         if not vis.any():
             raise SyncError(f"{rig_track}: the rig marker is never visible (all {len(vis)} samples are stamped 0 = "
                             "hidden); rig.static needs at least one pose")
-        T_rig_static, dt, dr = mean_pose(tr.T[vis])
+        T_rig_static, dt, dr = geometry.mean_pose(tr.T[vis])
         static_spread = (dt, dr)
         if dt > 1e-3 or dr > np.radians(0.5):
             notes.append(f"rig.static: the marker moved by up to {dt * 1e3:.2f} mm / {np.degrees(dr):.2f}° — "

@@ -175,7 +175,11 @@ def test_cli_end_to_end(session, truth, surface_yaml, tmp_path, capsys):
         assert needle in text, needle
     rec = read_transform_yaml(out)
     assert (rec.parent, rec.child, rec.transform_type) == ("microscope_marker", "left", "rigid")
-    assert rec.covariance is not None and rec.extra["comparison"]["translation_m"] > 0
+    # the reported difference is this X against the hand-eye X given (0.2 mm off the truth)
+    d_he = geometry.pose_error(rec.matrix, read_transform_yaml(he).matrix)
+    assert rec.covariance is not None
+    assert rec.extra["comparison"]["translation_m"] == pytest.approx(d_he[0], rel=1e-9, abs=1e-12)
+    assert rec.extra["comparison"]["rotation_rad"] == pytest.approx(d_he[1], rel=1e-9, abs=1e-12)
     dt, dr = geometry.pose_error(rec.matrix, X_true)
     assert dt < 0.3e-3 and np.degrees(dr) < 0.1, (dt * 1e3, np.degrees(dr))
     # the phantom's pose as one YAML, a window

@@ -456,6 +456,7 @@ def test_the_surface_view_depth_lies_on_the_phantom_and_matches_the_images(sessi
     assert seq["frames"]["count"] == 2 and len(list((out / "surface" / "left").glob("*.png"))) == 2
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(load_mesh(out / "meshes" / "phantom.stl", units="mm")))
+    points = {}
     for cam in ("left", "right"):
         z = np.load(out / seq[f"depth_{cam}"])
         mask = cv2.imread(str(out / seq[f"phantom_mask_{cam}"]), cv2.IMREAD_GRAYSCALE) > 0
@@ -470,8 +471,14 @@ def test_the_surface_view_depth_lies_on_the_phantom_and_matches_the_images(sessi
         P_mesh = g.transform_points(g.invert_transform(np.array(seq[f"T_{cam}_phantom"])), P_cam)
         d = scene.compute_distance(o3d.core.Tensor(P_mesh.astype(np.float32))).numpy()
         assert np.median(d) < 2e-5 and np.percentile(d, 99) < 1e-4       # float32 depth at 0.25 m: ~15 nm steps
-    T_lr = np.array(gt["T_left_right"])
-    assert np.allclose(np.array(seq["T_left_phantom"]), T_lr @ np.array(seq["T_right_phantom"]), atol=1e-12)
+        points[cam] = P_cam
+    # the left camera's phantom points, seen by the right camera, have the right depth map's depth
+    m = read_camera_yaml(out / "ground_truth" / "right.yaml")
+    P_r = g.transform_points(g.invert_transform(np.array(gt["T_left_right"])), points["left"])
+    uv = np.rint(cv2.projectPoints(P_r, np.zeros(3), np.zeros(3), m.K, m.dist)[0].reshape(-1, 2)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < m.width) & (uv[:, 1] >= 0) & (uv[:, 1] < m.height)
+    z_r = np.load(out / seq["depth_right"])[uv[inside, 1], uv[inside, 0]]
+    assert inside.mean() > 0.9 and np.median(np.abs(z_r - P_r[inside, 2])) < 1e-4
     view = render_stereo_view(0.25, noise=False)
     assert np.array_equal(view.depth_left, np.load(out / seq["depth_left"]))
     img = cv2.imread(str(out / "surface" / "left" / "000000.png")).astype(np.float64)

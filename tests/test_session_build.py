@@ -11,7 +11,8 @@ from pipelines.io import (CameraModel, TransformRecord, read_points, read_tum, w
                           write_tum)
 from pipelines.registration.digitize import digitize_files, digitize_points
 from pipelines.session import read_session
-from pipelines.session_build import build_session, mean_pose
+from pipelines.geometry import mean_pose
+from pipelines.session_build import build_session
 
 RNG_SEED = 11
 

@@ -26,7 +26,6 @@ import numpy as np
 from .. import geometry
 from ..errors import CalibrationError, GeometryError
 from ..io import TransformRecord
-from ..session_build import mean_pose
 from .chain import ChainAnalysis, ChainLink, analyze_chain
 
 #: a "static" marker whose samples lie farther than this from their mean pose moved (or was bumped):
@@ -67,7 +66,7 @@ def static_pose(times, T, window=None, n_hidden=0, max_translation_m=STATIC_MAX_
     times: (N,) s; T: (N, 4, 4) its poses; samples stamped 0 (hidden, the stamp-0 rule of
     :mod:`pipelines.io.tum`) are never used; window: (t0, t1) s, the samples used (None: all);
     n_hidden: hidden samples already left out by the reader (reported). The mean is
-    :func:`pipelines.session_build.mean_pose` (mean translation, quaternion mean rotation,
+    :func:`pipelines.geometry.mean_pose` (mean translation, quaternion mean rotation,
     Markley et al. 2007); its covariance is the samples' scatter Σ δᵢδᵢᵀ/(N − 1) / N with
     δᵢ = pose_delta(Tᵢ, T_mean) (independent samples; a tracker's noise is correlated over
     time and its bias is not in it, so this is a lower bound). Raises CalibrationError naming
@@ -94,7 +93,7 @@ def static_pose(times, T, window=None, n_hidden=0, max_translation_m=STATIC_MAX_
         where = f" in the window {window[0]:.3f} … {window[1]:.3f} s" if window is not None else ""
         raise CalibrationError(f"{name}: only {n} visible samples{where} ({n_hidden} hidden, stamp 0); need at least "
                                f"{MIN_STATIC_SAMPLES} of a still marker")
-    T_mean, dt, dr = mean_pose(T[keep])
+    T_mean, dt, dr = geometry.mean_pose(T[keep])
     if dt > max_translation_m or dr > max_rotation_rad:
         raise CalibrationError(
             f"{name}: the marker moved: its samples lie up to {dt * 1e3:.3f} mm and {np.degrees(dr):.3f}° from their "

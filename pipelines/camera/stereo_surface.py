@@ -206,11 +206,6 @@ class Rectification:
     _maps: dict = field(default_factory=dict, repr=False)
     _left_grid: np.ndarray = field(default=None, repr=False)
 
-    @property
-    def baseline_m(self) -> float:
-        """The rectified baseline, m (−P2[0, 3] / P2[0, 0])."""
-        return float(-self.P2[0, 3] / self.P2[0, 0])
-
     def maps(self, side: str):
         """(map_x, map_y) float32 remap tables of ``side`` (``left`` or ``right``)."""
         import cv2
@@ -342,7 +337,8 @@ class Disparity:
     gave none); lr_diff (H, W) float32: ``|d_L − d_R|`` px (NaN where not checked);
     lr_rejected (H, W) bool: valid in ``raw`` but removed by the left–right check; sigma (H, W)
     float32: the refinement's standard deviation of each disparity (px, :func:`refine_disparity`;
-    NaN without refinement).
+    NaN without refinement); zncc (H, W) float32: the refined window's zero-mean normalised
+    cross-correlation (NaN without refinement).
     """
 
     disparity: np.ndarray
@@ -477,10 +473,11 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
 
     left, right: rectified gray images (H, W); disparity: (H, W) px, NaN where invalid (the
     starting values, e.g. SGBM's); window_px: side of the square window (odd); iterations: Gauss–
-    Newton steps. Returns (disparity, sigma): (H, W) float32 px, NaN where the input is invalid or
-    where the refined value moved more than 1 px from the start; and the Gauss–Newton standard
-    deviation of each value, ``σ_d = sqrt(mean r² / Σ g²)`` px (the window's mean squared residual
-    over its gradient energy, in the normalised images).
+    Newton steps. Returns (disparity, sigma, zncc), each (H, W) float32: the disparity px, NaN
+    where the input is invalid or where the refined value moved more than 1 px from the start; the
+    Gauss–Newton standard deviation of each value, ``σ_d = sqrt(mean r² / Σ g²)`` px (the window's
+    mean squared residual over its gradient energy, in the normalised images); the window's
+    zero-mean normalised cross-correlation after the refinement.
     """
     import cv2
     Ln, Rn = normalise_contrast(left), normalise_contrast(right)

@@ -17,7 +17,6 @@ Outputs (each written atomically; nothing is written when the reconstruction fai
   blue) and the ROI outlined, for a person to look at.
 """
 
-import io as _io
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CameraError, FileFormatError
-from ..io import atomic_write, read_camera_yaml, read_frames_csv, read_stereo_yaml, write_cloud
+from ..io import atomic_write, npy_bytes, read_camera_yaml, read_frames_csv, read_stereo_yaml, write_cloud
 from .sources import IMAGE_SUFFIXES, list_images
 from .stereo_surface import StereoSurfaceOptions, preview_image, rectification_from_calibration, reconstruct_surface
 
@@ -97,12 +96,6 @@ class StereoSurfaceRun:
         return "\n".join(lines)
 
 
-def _npy_bytes(a):
-    buf = _io.BytesIO()
-    np.save(buf, a, allow_pickle=False)
-    return buf.getvalue()
-
-
 def stereo_surface_files(left, right, stereo_path, camera_left_path, camera_right_path, out_path,
                          options: StereoSurfaceOptions = None, depth_path=None, preview_path=None,
                          progress: bool = True) -> StereoSurfaceRun:
@@ -142,7 +135,7 @@ def stereo_surface_files(left, right, stereo_path, camera_left_path, camera_righ
     colors = None if Path(out_path).suffix.lower() == ".npy" else surface.colors
     run.files["cloud"] = write_cloud(out_path, surface.points, confidence=surface.confidence, colors=colors)
     if depth_path is not None:
-        run.files["depth"] = atomic_write(depth_path, _npy_bytes(surface.depth_map()))
+        run.files["depth"] = atomic_write(depth_path, npy_bytes(surface.depth_map()))
     if preview_path is not None:
         ok, png = cv2.imencode(".png", preview_image(lefts[0], surface))
         if not ok:

@@ -29,7 +29,7 @@ only by the functions that need them.
 """
 
 from .base import (MAX_ABS_COORDINATE_M, PLAIN_NAME, UNIT_SCALE, atomic_write, check_coordinates, check_name,
-                   content_lines, is_plain_name, parse_float, plain, read_bytes, read_lines, read_text)
+                   content_lines, is_plain_name, npy_bytes, parse_float, plain, read_bytes, read_lines, read_text)
 from .cloud import CLOUD_SUFFIXES, PointCloudData, read_cloud, write_cloud
 from .chain_yaml import CHAIN_SPEC, ChainFile, ChainLinkRecord, read_chain_yaml, write_chain_yaml
 from .camera_yaml import (CAMERA_YAML_KEYS, DISTORTION_MODELS, REFUSED_MODELS, CameraModel, check_camera_model,

@@ -56,6 +56,14 @@ def write_error(path, e):
     return FileFormatError(path, None, f"cannot write: {reason}")
 
 
+def npy_bytes(a):
+    """The bytes of the .npy file of array ``a`` (no pickles), for :func:`atomic_write`."""
+    import io
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(a), allow_pickle=False)
+    return buf.getvalue()
+
+
 def atomic_write(path, data):
     """Write ``data`` (str, written as UTF-8, or bytes) to ``path`` through a temporary file in
     the same folder and a rename, so a reader never sees half a file.

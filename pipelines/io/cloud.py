@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileFormatError
-from .base import MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, read_bytes
+from .base import MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, npy_bytes, read_bytes
 
 #: point-cloud file types, by suffix
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy")
@@ -429,9 +429,7 @@ def _write_npy(path, P, conf, colors):
         raise FileFormatError(path, None, "cannot write colours to NPY (it holds x y z [confidence]); write .ply "
                                           "or .pcd to keep them")
     a = P if conf is None else np.column_stack([P, conf])
-    buf = _io.BytesIO()
-    np.save(buf, np.ascontiguousarray(a, dtype=np.float64), allow_pickle=False)
-    return atomic_write(path, buf.getvalue())
+    return atomic_write(path, npy_bytes(np.ascontiguousarray(a, dtype=np.float64)))
 
 
 _READERS = {".ply": _read_ply, ".pcd": _read_pcd, ".npy": _read_npy}

@@ -32,7 +32,6 @@ whose colour posterior p_f > 0.5 under the colour models taken at the chain's po
 object's rectangle grown by ``band_px``), ``seconds``.
 """
 
-import io
 import math
 import os
 import sys
@@ -167,7 +166,7 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     (frames) of the temporal average taken along the directions the image does not see
     (:func:`smooth_unobserved`; 0: none). Returns :class:`RefineResult`.
     """
-    from ..io import atomic_write, write_tum
+    from ..io import atomic_write, npy_bytes, write_tum
     from ..render.labels import LOD_TOLERANCE_PX, LabelRenderer, cached_camera_plan, check_inputs
     from ..session import read_session, write_session_yaml
     t_start = time.perf_counter()
@@ -278,9 +277,7 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
             write_tum(path, c.times[ok], poses[k][n][ok],
                       comment=f"T_{k}_{n}: refined by ambfpp refine where refine.csv says so, else the chain's pose")
             new["poses"][k][n] = os.fspath(path.resolve())
-            buf = io.BytesIO()
-            np.save(buf, covs[k][n])
-            atomic_write(out / "covariance" / f"{k}_{n}.npy", buf.getvalue())
+            atomic_write(out / "covariance" / f"{k}_{n}.npy", npy_bytes(covs[k][n]))
     out_yaml = write_session_yaml(out / "session.yaml", new)
     result = RefineResult(out, Path(out_yaml), rows, [tuple(g) for g in groups], time.perf_counter() - t_start,
                           frame_seconds, cov_prior)

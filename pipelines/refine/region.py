@@ -62,13 +62,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import geometry
-from ..errors import AmbfppError
-
-
-class RefineError(AmbfppError):
-    """Input that cannot be refined as asked (unknown object, no stereo rig for a stereo request,
-    missing frames, a prior that is not a covariance)."""
-
+from ..errors import RefineError
 
 @dataclass(frozen=True)
 class RegionParams:

@@ -221,10 +221,8 @@ class PhantomResult:
                 f"within {self.inlier_threshold_m * 1e3:.2f} mm, {self.n_agree} of {self.n_starts} starts agreed")
         if self.landmark_rms_m is not None:
             line += f", landmark RMS {self.landmark_rms_m * 1e3:.2f} mm"
-        if self.runner_up_inlier_fraction is not None and self.runner_up_inlier_fraction > 0.9 * self.inlier_fraction:
-            line += (f"; WARNING: another pose fits {self.runner_up_inlier_fraction:.1%} of the points: "
-                     "the shape (or the part digitised) is ambiguous, give landmarks")
-        return line
+        return line + ambiguity_warning(self.runner_up_inlier_fraction, self.inlier_fraction, "the points",
+                                        "the shape (or the part digitised) is ambiguous, give landmarks")
 
     def to_record(self, parent="tracker", child="phantom"):
         """A :class:`TransformRecord` for :func:`pipelines.io.write_transform_yaml`."""
@@ -240,6 +238,14 @@ class PhantomResult:
         return TransformRecord(matrix=self.T_tracker_phantom, parent=parent, child=child,
                                method="phantom-point-to-plane-icp", n_samples=self.n_points, transform_type="rigid",
                                residuals=residuals, covariance=self.covariance, extra=extra)
+
+
+def ambiguity_warning(runner_up, inlier_fraction, points, advice):
+    """'' or a summary-line WARNING when another start's pose (inlier fraction ``runner_up``) fits
+    nearly as many of ``points`` (words, e.g. 'the points') as the one kept (≥ 90 %)."""
+    if runner_up is None or runner_up <= 0.9 * inlier_fraction:
+        return ""
+    return f"; WARNING: another pose fits {runner_up:.1%} of {points}: {advice}"
 
 
 def so3_starts(n):

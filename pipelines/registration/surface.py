@@ -39,7 +39,7 @@ import numpy as np
 from .. import geometry
 from ..errors import RegistrationError
 from ..io import TransformRecord
-from .phantom import PhantomResult, default_schedule, prepare_phantom, register_phantom
+from .phantom import PhantomResult, ambiguity_warning, default_schedule, prepare_phantom, register_phantom
 
 #: fewest points (after downsampling) a cloud must keep
 MIN_POINTS = 30
@@ -94,10 +94,8 @@ class SurfaceResult(geometry.PoseSigmas):
                 f"rotation {np.degrees(np.sqrt(np.sum(self.std_rotation_rad ** 2))):.4f}°")
         if self.start == "global":
             line += f", {self.n_agree} of {self.n_starts} starts agreed"
-        if self.runner_up_inlier_fraction is not None and self.runner_up_inlier_fraction > 0.9 * self.inlier_fraction:
-            line += (f"; WARNING: another pose fits {self.runner_up_inlier_fraction:.1%} of the search points: the "
-                     "visible part of the shape is ambiguous, give --init or --landmarks")
-        return line
+        return line + ambiguity_warning(self.runner_up_inlier_fraction, self.inlier_fraction, "the search points",
+                                        "the visible part of the shape is ambiguous, give --init or --landmarks")
 
     def to_record(self, parent="camera", child="phantom"):
         """A :class:`TransformRecord` (rigid, with the covariance) for

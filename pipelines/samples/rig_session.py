@@ -40,7 +40,7 @@ from .. import geometry as g                                            # noqa: 
 from ..camera.board import Board, write_board_yaml                      # noqa: E402
 from ..errors import AmbfppError                                        # noqa: E402
 from ..io import (CameraModel, TransformRecord, _plain, atomic_write, write_camera_yaml,  # noqa: E402
-                  write_frames_csv, write_transform_yaml, write_tum)
+                  npy_bytes, write_frames_csv, write_transform_yaml, write_tum)
 
 SEED = 7
 #: pose_tracker(t_frame + OFFSET_S) matches the frame (the convention of pipelines/sync/align.py):
@@ -406,14 +406,6 @@ def _working_views(sc):
                    for cam, T in ((sc.LEFT, sc.T_HEAD_LEFT), (sc.RIGHT, sc.T_HEAD_RIGHT))}
     T_cam_head = {"left": g.invert_transform(sc.T_HEAD_LEFT), "right": g.invert_transform(sc.T_HEAD_RIGHT)}
     return T_cam_world, T_cam_head
-
-
-def npy_bytes(a):
-    """The bytes of ``a`` as a .npy file."""
-    import io
-    buf = io.BytesIO()
-    np.save(buf, a)
-    return buf.getvalue()
 
 
 def _surface_frames(s, plan, bag, bar):
