@@ -110,18 +110,19 @@ def test_the_point_cloud_route_meets_its_targets_with_the_demos_own_calibration(
 
 
 def test_refinement_stage_improves_the_noisy_drill_and_keeps_the_clean_one(demo):
-    """Issue 17's demo stage: with 0.3 mm / 0.2° chain noise the refined drill is closer to the truth
-    (translation, rotation, IoU) and without added noise it is not worse (medians)."""
+    """Issue 17's demo stage: with 0.3 mm / 0.2° chain noise the refined drill's median translation and
+    rotation errors are at most half the unrefined ones (measured 49 %, 34 %) and its IoU rises; without
+    added noise none of them is worse (measured 78 %, 99 %, IoU 0.977 → 0.995)."""
     from pipelines.samples.refine_demo import median_stats
     from pipelines.refine.refine_files import accuracy_vs_truth
     ses, work = demo["session"], demo["result"]["work"]
     truth = {c: ses / "ground_truth" / f"drilling_{c}_drill.tum" for c in ("left", "right")}
     cams = {c: ses / "ground_truth" / f"{c}.yaml" for c in ("left", "right")}
-    for before, after, worse_ok in ((work / "session" / "session.yaml", work / "refine" / "chain_prior" / "session.yaml", 1.02),
+    for before, after, worse_ok in ((work / "session" / "session.yaml", work / "refine" / "chain_prior" / "session.yaml", 1.0),
                                     (work / "refine" / "noisy_session" / "session.yaml",
-                                     work / "refine" / "noisy" / "session.yaml", 0.8)):
+                                     work / "refine" / "noisy" / "session.yaml", 0.5)):
         b = median_stats(accuracy_vs_truth(before, "drill", truth, cams))
         a = median_stats(accuracy_vs_truth(after, "drill", truth, cams))
         assert a["translation_mm"] <= worse_ok * b["translation_mm"], (a, b)
         assert a["rotation_deg"] <= worse_ok * b["rotation_deg"], (a, b)
-        assert a["iou"] >= b["iou"] - 1e-3, (a, b)
+        assert a["iou"] >= b["iou"], (a, b)

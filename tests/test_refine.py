@@ -80,8 +80,7 @@ def test_noise_is_mostly_removed(noisy_run):
     """0.3 mm / 0.2° chain noise: refined errors at most half the unrefined ones (issue 17), masks closer
     to the truth. The drill is a surface of revolution: the image does not see the rotation about its
     axis, which only the temporal fit along that direction (smooth_unobserved) reduces. Measured here:
-    translation 41 %, rotation 45 %, rotation without the axis 37 %, IoU 0.82 → 0.994 (without the
-    temporal fit: rotation 53 %)."""
+    translation 40 %, rotation 46 %, rotation without the axis 41 %, IoU 0.82 → 0.993."""
     res, before, after, _ = noisy_run
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
     assert after["translation_mm"] <= 0.5 * before["translation_mm"]
@@ -121,8 +120,9 @@ def test_outputs_read_back(noisy_run):
 def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
     """A chain with a small constant error (like a hand-eye offset) and no added noise, prior of its size:
     refinement does not make the median translation or IoU worse. Measured: translation 0.094 → 0.041 mm,
-    IoU 0.962 → 0.996; rotation 0.0206 → 0.0228° (0.021° with region means only): the chain's 0.02° is at
-    the edge measurement's own floor (0.025° from the true pose), so the rotation may rise by a tenth."""
+    IoU 0.962 → 0.995; rotation 0.0206 → 0.0211°: the chain's 0.02° is at the image's own floor (from the
+    true pose the refinement lands 0.025° away, from the frames' aliasing), so the rotation may rise by a
+    few per cent (by 14 % with the edge offset alone, edge_weight=1)."""
     path, truth = truth_session
     s = read_session(path)
     T_rl = np.asarray(s.stereo["T_right_left"])
@@ -143,7 +143,7 @@ def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
     after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth))
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
     assert after["translation_mm"] <= before["translation_mm"]
-    assert after["rotation_deg"] <= 1.15 * before["rotation_deg"]
+    assert after["rotation_deg"] <= 1.05 * before["rotation_deg"]
     assert after["iou"] >= before["iou"]
 
 
@@ -288,6 +288,8 @@ def test_bad_inputs(truth_session, tmp_path):
         refine_pose([], np.eye(4), np.zeros((6, 6)), lambda T: [], 1)
     with pytest.raises(RefineError, match="edge_plateau_px < edge_band_px"):
         RegionParams(edge_plateau_px=9.0)
+    with pytest.raises(RefineError, match="edge_weight: expected a share from 0 to 1"):
+        RegionParams(edge_weight=1.5)
 
 
 def test_cli(truth_session, tmp_path, capsys):
