@@ -333,7 +333,8 @@ def _refine(args):
     res = refine_session(args.session, args.out, objects=args.objects, prior_sigma_mm=args.prior_sigma_mm,
                          prior_sigma_deg=args.prior_sigma_deg, chain=args.chain, smoothing=args.smooth,
                          stereo=args.stereo, progress=not args.no_progress,
-                         unobserved_window=args.unobserved_window)
+                         time_window=args.time_window, motion_sigma_mm=args.motion_sigma_mm,
+                         motion_sigma_deg=args.motion_sigma_deg)
     print("\n".join(res.lines()))
     print(f"wrote {res.session_yaml} and {res.out_dir / 'report.md'}")
 
@@ -730,9 +731,14 @@ def build_parser():
                     help="per-axis σ of the chain's rotation (default 0.2; ignored with --chain)")
     rf.add_argument("--smooth", nargs="?", type=_bounded(0.0, 1e3), const=1.0, default=0.0, metavar="FRAMES",
                     help="average the refined corrections over neighbouring frames (Gaussian σ, default 1 frame)")
-    rf.add_argument("--unobserved-window", type=_int_in(0, 1000), default=4, metavar="FRAMES",
-                    help="half-width of the quadratic fit over time along the directions the image does not see "
-                         "(e.g. a drill's roll about its axis; default 4, 0: none)")
+    rf.add_argument("--time-window", type=_int_in(0, 1000), default=4, metavar="FRAMES",
+                    help="half-width of the quadratic fit over neighbouring frames that each pose is fused with "
+                         "where the image measured it less well than the fit predicts it (e.g. a drill's roll "
+                         "about its axis; default 4, 0: none)")
+    rf.add_argument("--motion-sigma-mm", type=_bounded(0.0, 1e3), default=0.05, metavar="MM",
+                    help="per-axis σ of the motion about that quadratic (default 0.05)")
+    rf.add_argument("--motion-sigma-deg", type=_bounded(0.0, 90.0), default=0.05, metavar="DEG",
+                    help="per-axis σ of the rotation about that quadratic (default 0.05)")
     views = rf.add_mutually_exclusive_group()
     views.add_argument("--stereo", action="store_true", default=None,
                        help="require the session's stereo rig (default: use it when the session has one)")

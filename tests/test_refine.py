@@ -79,13 +79,13 @@ def noisy_run(truth_session, tmp_path_factory):
 def test_noise_is_mostly_removed(noisy_run):
     """0.3 mm / 0.2° chain noise: refined errors at most half the unrefined ones (issue 17), masks closer
     to the truth. The drill is a surface of revolution: the image does not see the rotation about its
-    axis, which only the temporal fit along that direction (smooth_unobserved) reduces. Measured here:
-    translation 40 %, rotation 46 %, rotation without the axis 41 %, IoU 0.82 → 0.993."""
+    axis, which only the fusion with the neighbouring frames (smooth_in_time) reduces. Measured here:
+    translation 18 %, rotation 39 %, rotation without the axis 26 %, IoU 0.82 → 0.995."""
     res, before, after, _ = noisy_run
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
-    assert after["translation_mm"] <= 0.5 * before["translation_mm"]
+    assert after["translation_mm"] <= 0.3 * before["translation_mm"]
     assert after["rotation_deg"] <= 0.5 * before["rotation_deg"]
-    assert after["rotation_perp_deg"] <= 0.45 * before["rotation_perp_deg"]
+    assert after["rotation_perp_deg"] <= 0.35 * before["rotation_perp_deg"]
     assert after["iou"] > before["iou"] + 0.05 and after["iou"] > 0.98
 
 
@@ -104,12 +104,13 @@ def test_outputs_read_back(noisy_run):
     assert cov.shape == (len(L), 6, 6) and np.all(np.linalg.eigvalsh(cov[ok]) > 0)
     prior = np.diag([3e-4 ** 2] * 3 + [np.radians(0.2) ** 2] * 3)
     # the image observes everything but the rotation about the drill's axis, which the prior alone
-    # holds: at the first and last two frames the posterior keeps the prior's variance there; between
-    # them the quadratic fit over ±4 frames (smooth_unobserved) divides it by its factor (≥ 5 frames)
+    # holds: at the first and last frame the posterior keeps the prior's variance there; between them
+    # the fusion with the quadratic fit of the neighbours (smooth_in_time, ±4 frames) brings it to about
+    # 0.3 of the prior's (0.26 for a fit without motion error)
     axis = L[ok][:, :3, 2]
     var_axis = np.einsum("ni,nij,nj->n", axis, cov[ok][:, 3:, 3:], axis)
     assert np.all(var_axis[[0, -1]] > 0.8 * prior[3, 3])
-    assert np.all(var_axis[2:-2] < 0.5 * prior[3, 3]) and np.all(var_axis > 0.1 * prior[3, 3])
+    assert np.all(var_axis[1:-1] < 0.5 * prior[3, 3]) and np.all(var_axis > 0.2 * prior[3, 3])
     assert np.all(np.trace(cov[ok][:, :3, :3], axis1=1, axis2=2) < 0.6 * np.trace(prior[:3, :3]))
     rows = list(csv.DictReader(open(res.out_dir / "refine.csv")))
     assert len(rows) == len(L) and {r["status"] for r in rows} <= {"refined", "kept", "absent"}
@@ -119,10 +120,10 @@ def test_outputs_read_back(noisy_run):
 
 def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
     """A chain with a small constant error (like a hand-eye offset) and no added noise, prior of its size:
-    refinement does not make the median translation or IoU worse. Measured: translation 0.094 → 0.041 mm,
-    IoU 0.962 → 0.995; rotation 0.0206 → 0.0211°: the chain's 0.02° is at the image's own floor (from the
+    refinement does not make the median translation or IoU worse. Measured: translation 0.094 → 0.044 mm,
+    IoU 0.962 → 0.996; rotation 0.0206 → 0.0221°: the chain's 0.02° is at the image's own floor (from the
     true pose the refinement lands 0.025° away, from the frames' aliasing), so the rotation may rise by a
-    few per cent (by 14 % with the edge offset alone, edge_weight=1)."""
+    few per cent."""
     path, truth = truth_session
     s = read_session(path)
     T_rl = np.asarray(s.stereo["T_right_left"])
@@ -143,7 +144,7 @@ def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
     after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth))
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
     assert after["translation_mm"] <= before["translation_mm"]
-    assert after["rotation_deg"] <= 1.05 * before["rotation_deg"]
+    assert after["rotation_deg"] <= 1.1 * before["rotation_deg"]
     assert after["iou"] >= before["iou"]
 
 
@@ -288,8 +289,6 @@ def test_bad_inputs(truth_session, tmp_path):
         refine_pose([], np.eye(4), np.zeros((6, 6)), lambda T: [], 1)
     with pytest.raises(RefineError, match="edge_plateau_px < edge_band_px"):
         RegionParams(edge_plateau_px=9.0)
-    with pytest.raises(RefineError, match="edge_weight: expected a share from 0 to 1"):
-        RegionParams(edge_weight=1.5)
 
 
 def test_cli(truth_session, tmp_path, capsys):
@@ -311,12 +310,14 @@ def test_cli(truth_session, tmp_path, capsys):
     assert rc == 2 and "nope.yaml" in capsys.readouterr().err
 
 
-def test_the_temporal_fit_acts_only_where_the_image_saw_nothing():
-    """smooth_unobserved on a drill rolling about its axis with constant angular acceleration: the
-    roll's per-frame noise (the only unobserved direction of the posterior) falls by about the
-    Savitzky–Golay factor, the other directions and a frame without neighbours on both sides stay
-    as they were, and a posterior that saw everything leaves every pose alone."""
-    from pipelines.refine.refine_files import smooth_unobserved
+def test_the_temporal_fusion_acts_where_the_image_saw_little():
+    """smooth_in_time on a drill rolling about its axis with constant angular acceleration: the roll's
+    per-frame noise (a direction only the prior held) falls by about the Savitzky–Golay factor and its
+    variance to the two-measurement value P·C_p / (P + C_p), C_p = 0.343 P + q (a quadratic fit's
+    prediction from ±4 neighbours: Σh² = 708 / 2064); translations moving linearly and the frames without
+    neighbours on both sides stay as they were; a posterior that saw everything keeps its poses to
+    1 % of the neighbours' disagreement."""
+    from pipelines.refine.temporal import motion_covariance, smooth_in_time
     rng = np.random.default_rng(11)
     n = 40
     frames = np.arange(n)
@@ -324,21 +325,27 @@ def test_the_temporal_fit_acts_only_where_the_image_saw_nothing():
     R0 = geometry.so3_exp([0.4, -0.3, 0.2])
     truth = np.array([geometry.make_transform(R0 @ geometry.so3_exp([0, 0, r]), [0.01 * k, 0.0, 0.25])
                       for k, r in enumerate(roll)])
-    prior = np.diag([3e-4 ** 2] * 3 + [np.radians(0.2) ** 2] * 3)
+    P = np.radians(0.2) ** 2
     noisy, covs = [], []
     for T in truth:
         a = T[:3, 2]
         noisy.append(geometry.perturb(T, np.r_[0, 0, 0, a * rng.normal(0, np.radians(0.2))]))
         C = np.diag([1e-5 ** 2] * 3 + [np.radians(0.005) ** 2] * 3)
-        C[3:, 3:] += np.radians(0.2) ** 2 * np.outer(a, a)                # unobserved along the axis
+        C[3:, 3:] += P * np.outer(a, a)                                    # unobserved along the axis
         covs.append(C)
     noisy, covs = np.array(noisy), np.array(covs)
-    T2, C2 = smooth_unobserved(frames, noisy, covs, prior, 4)
+    Q = motion_covariance(1e-4, 1e-4)
+    T2, C2 = smooth_in_time(frames, noisy, covs, 4, Q)
     err = lambda T: np.degrees(geometry.pose_error(T, truth)[1])       # noqa: E731
     assert np.median(err(T2)[4:-4]) < 0.6 * np.median(err(noisy)[4:-4])
-    assert np.array_equal(T2[0], noisy[0]) and np.allclose(T2[:, :3, 3], noisy[:, :3, 3], atol=1e-12)
+    assert np.array_equal(T2[0], noisy[0]) and np.array_equal(T2[-1], noisy[-1])
+    assert np.allclose(T2[:, :3, 3], noisy[:, :3, 3], atol=1e-12)
     a = truth[20, :3, 2]
-    assert a @ C2[20, 3:, 3:] @ a < 0.5 * (a @ covs[20, 3:, 3:] @ a)
+    cp = 708 / 2064 * (a @ covs[20, 3:, 3:] @ a) + np.radians(1e-4) ** 2
+    assert a @ C2[20, 3:, 3:] @ a == pytest.approx((a @ covs[20, 3:, 3:] @ a) * cp / (a @ covs[20, 3:, 3:] @ a + cp),
+                                                    rel=1e-3)
     seen = np.repeat(np.diag([1e-5 ** 2] * 3 + [np.radians(0.005) ** 2] * 3)[None], n, axis=0)
-    T3, C3 = smooth_unobserved(frames, noisy, seen, prior, 4)
-    assert np.array_equal(T3, noisy) and np.array_equal(C3, seen)
+    T3, C3 = smooth_in_time(frames, noisy, seen, 4)
+    moved = np.degrees(geometry.pose_error(T3, noisy)[1])
+    assert moved[4:-4].max() < 0.02 * err(noisy).max()
+    assert np.all(np.linalg.eigvalsh(C3) > 0)

@@ -8,7 +8,9 @@ it names) both views are used at once: the pose refined is T_left_obj and the ri
 T_right_left · T_left_obj; without one each camera is refined alone. The prior is the chain's
 covariance of T_cam_obj: per-axis σ (``prior_sigma_mm``, ``prior_sigma_deg``) or the first-order
 covariance of a chain YAML (``chain``; :func:`pipelines.calibration.chain.analyze_chain`, the
-chain running from the camera to the object frame).
+chain running from the camera to the object frame). Each refined pose is then fused with the
+prediction of its neighbours in time (:func:`pipelines.refine.temporal.smooth_in_time`), which
+takes over where the image measured little (a drill's roll about its axis).
 
 Output folder::
 
@@ -27,7 +29,8 @@ where it was not applied), ``dx_mm, dy_mm, dz_mm, rx_deg, ry_deg, rz_deg`` (its 
 reference camera axes), ``mahalanobis`` (under the prior), ``n_lines``, ``contrast``,
 ``good_share``, ``variance_factor``, ``sigma_mm``, ``sigma_deg`` (√trace of the translation /
 rotation blocks of the written covariance), ``iou_before_<cam>``, ``iou_after_<cam>`` (the
-rendered mask at the chain's / the written pose against the frame's own segmentation: pixels
+rendered mask at the chain's / the refined pose, before the fusion over time, which moves it along
+directions the silhouette hardly sees, against the frame's own segmentation: pixels
 whose colour posterior p_f > 0.5 under the colour models taken at the chain's pose, inside the
 object's rectangle grown by ``band_px``), ``seconds``.
 """
@@ -44,14 +47,11 @@ import numpy as np
 from .. import geometry
 from .region import (RefineError, RegionParams, View, color_histograms, contour_lines, posterior_image, rebuilt_rows,
                      refine_pose)
+from .temporal import MOTION_SIGMA_DEG, MOTION_SIGMA_MM, TIME_WINDOW, motion_covariance, smooth_in_time
 
 #: default prior: the chain noise the issue names (0.3 mm, 0.2° per axis)
 PRIOR_SIGMA_MM = 0.3
 PRIOR_SIGMA_DEG = 0.2
-#: smooth_unobserved: half-width (frames) of the temporal average along unobserved directions, and
-#: the whitened posterior variance above which a direction counts as unobserved
-UNOBSERVED_WINDOW = 4
-UNOBSERVED_RATIO = 0.95
 
 
 @dataclass
@@ -149,7 +149,8 @@ def _rect(masks, grow, W, H):
 
 def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIGMA_MM, prior_sigma_deg=PRIOR_SIGMA_DEG,
                    chain=None, smoothing=0.0, stereo=None, progress=True, params=None, backend="pyrender",
-                   frames=None, lod_tolerance_px=None, unobserved_window=UNOBSERVED_WINDOW) -> RefineResult:
+                   frames=None, lod_tolerance_px=None, time_window=TIME_WINDOW, motion_sigma_mm=MOTION_SIGMA_MM,
+                   motion_sigma_deg=MOTION_SIGMA_DEG) -> RefineResult:
     """Refine the poses of ``objects`` (default: all) of a session against its frames.
 
     session_yaml: session.yaml (or its folder); out_dir: output folder (layout in the module
@@ -162,9 +163,11 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     label renderer's; frames: frame indices to refine (default all; the others keep the chain's
     poses); lod_tolerance_px: the label renderer's level-of-detail tolerance (None: the labels'
     :data:`pipelines.render.labels.LOD_TOLERANCE_PX`; 0: always the full meshes; on the sample
-    session both give the same drill silhouettes, 0 is slower); unobserved_window: half-width
-    (frames) of the temporal average taken along the directions the image does not see
-    (:func:`smooth_unobserved`; 0: none). Returns :class:`RefineResult`.
+    session both give the same drill silhouettes, 0 is slower); time_window: half-width (frames) of
+    the neighbourhood whose quadratic fit each refined pose is fused with, direction by direction
+    by their covariances (:func:`pipelines.refine.temporal.smooth_in_time`; 0: none);
+    motion_sigma_mm, motion_sigma_deg: per-axis σ of the motion about that quadratic. Returns
+    :class:`RefineResult`.
     """
     from ..io import atomic_write, npy_bytes, write_tum
     from ..render.labels import LOD_TOLERANCE_PX, LabelRenderer, cached_camera_plan, check_inputs
@@ -206,7 +209,7 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
         for n in names:
             ok = np.all(np.isfinite(c.poses[n]), axis=(1, 2))
             covs[k][n][ok] = cov_prior
-    rows, frame_seconds, corrections = [], [], {}
+    rows, frame_seconds, corrections, row_of = [], [], {}, {}
     from tqdm import tqdm
     n_frames = {g: len(session.cameras[g[0]]) for g in groups}
     todo = {g: (range(n_frames[g]) if frames is None else [i for i in frames if 0 <= i < n_frames[g]]) for g in groups}
@@ -226,13 +229,15 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
                 for obj in objects:
                     rows.append(_refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Rimg,
                                             T_cam_ref, cov_prior, renderer, params, frame_seconds, corrections))
+                    row_of[(grp, obj, i)] = rows[-1]
                 bar.update(1)
     finally:
         bar.close()
         renderer.close()
     if smoothing and smoothing > 0:
         _smooth(rows, corrections, poses, session, groups, T_cam_ref, float(smoothing))
-    if unobserved_window:
+    if time_window:
+        Q = motion_covariance(motion_sigma_mm, motion_sigma_deg)
         for grp in groups:
             for obj in objects:
                 keys = sorted(i for (g, o, i) in corrections if g == grp and o == obj)
@@ -240,14 +245,10 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
                     continue
                 T = np.array([T_cam_ref[grp[0]] @ poses[grp[0]][obj][i] for i in keys])
                 C = np.array([corrections[(grp, obj, i)][1] for i in keys])
-                T2, C2 = smooth_unobserved(np.array(keys), T, C, cov_prior, int(unobserved_window))
-                B = np.zeros((6, 6))
+                T2, C2 = smooth_in_time(np.array(keys), T, C, int(time_window), Q)       # reference camera frame
                 for n, i in enumerate(keys):
-                    for k in grp:
-                        R = T_cam_ref[k][:3, :3]
-                        poses[k][obj][i] = T_cam_ref[k] @ T2[n]
-                        B[:3, :3], B[3:, 3:] = R, R
-                        covs[k][obj][i] = B @ C2[n] @ B.T
+                    _store(poses, covs, grp, obj, i, T2[n], C2[n], T_cam_ref)
+                    row_of[(grp, obj, i)].update(_sigmas(C2[n]))
     # ---- write the refined session
     out.mkdir(parents=True, exist_ok=True)
     (out / "poses").mkdir(exist_ok=True)
@@ -298,8 +299,7 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
     if not present:
         return row
     t0 = time.perf_counter()
-    T_ref_cam = {k: T_cam_ref[k] for k in grp}
-    views = [View(images[k], plans[k].K, plans[k].dist, Rimg[k] @ T_ref_cam[k], k, rebuilt_rows(images[k]) if
+    views = [View(images[k], plans[k].K, plans[k].dist, Rimg[k] @ T_cam_ref[k], k, rebuilt_rows(images[k]) if
                   params.kept_rows_only else None) for k in grp]
     cache = {}
 
@@ -307,7 +307,7 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
         out = []
         for k in grp:
             P = np.stack([poses[k][n][i] for n in names])
-            P[k_obj] = T_ref_cam[k] @ T
+            P[k_obj] = T_cam_ref[k] @ T
             lab = renderer.render(plans[k], P, k, i)
             out.append((lab.mask, lab.depth))
         cache[T.tobytes()] = out
@@ -324,9 +324,7 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
                 "dx_mm": d[0] * 1e3, "dy_mm": d[1] * 1e3, "dz_mm": d[2] * 1e3,
                 "rx_deg": math.degrees(d[3]), "ry_deg": math.degrees(d[4]), "rz_deg": math.degrees(d[5]),
                 "mahalanobis": res.mahalanobis, "n_lines": int(sum(res.n_lines)), "contrast": res.contrast,
-                "good_share": res.good_share, "variance_factor": res.variance_factor,
-                "sigma_mm": float(np.sqrt(np.trace(res.covariance[:3, :3])) * 1e3),
-                "sigma_deg": float(np.degrees(np.sqrt(np.trace(res.covariance[3:, 3:]))))})
+                "good_share": res.good_share, "variance_factor": res.variance_factor, **_sigmas(res.covariance)})
     for v, (ids0, dep0), (ids1, _) in zip(views, renders_prior, renders_after):
         lines = contour_lines(ids0, dep0, oid, v.K, v.dist, params.n_lines, params.border_px, params.blur_px)
         model = color_histograms(v.image, lines, ids0, oid, params.bins, params.skip_px, params.band_px, 0)
@@ -342,56 +340,24 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
     row["seconds"] = frame_seconds[-1]
     if res.refined:
         corrections[(grp, obj, i)] = (d, res.covariance)
-        B = np.zeros((6, 6))
-        for k in grp:
-            R = T_ref_cam[k][:3, :3]
-            poses[k][obj][i] = T_ref_cam[k] @ res.T
-            B[:3, :3], B[3:, 3:] = R, R
-            covs[k][obj][i] = B @ res.covariance @ B.T
+        _store(poses, covs, grp, obj, i, res.T, res.covariance, T_cam_ref)
     return row
 
 
-def smooth_unobserved(frames: np.ndarray, T: np.ndarray, cov: np.ndarray, cov_prior: np.ndarray, window: int,
-                      seen_ratio: float = UNOBSERVED_RATIO):
-    """Average each refined pose over its neighbours in time along the directions its image did
-    not measure, leaving the measured ones as refined.
+def _sigmas(cov):
+    """refine.csv's sigma_mm / sigma_deg: √trace of the translation / rotation blocks of a covariance."""
+    return {"sigma_mm": float(np.sqrt(np.trace(cov[:3, :3])) * 1e3),
+            "sigma_deg": float(np.degrees(np.sqrt(np.trace(cov[3:, 3:]))))}
 
-    frames (F,) increasing frame indices; T (F, 4, 4) refined poses T_cam_obj (m); cov (F, 6, 6)
-    their posterior covariances and cov_prior (6, 6) the prior's (pipelines.geometry
-    perturbation: [δt, δφ], camera frame, decoupled — a rotation about the object's own origin has
-    no translation part); window: the half-width in frames. Per frame, the directions whose
-    posterior variance, whitened by the prior, is still above ``seen_ratio`` of the prior's are
-    the unobserved ones (for a surface of revolution: the rotation about its axis). Their
-    component of δ_j = pose_delta(T_j, T_i) over the frames j = i + m present within ±window
-    (at least 5, on both sides) is fitted by a quadratic in m (a Savitzky–Golay smoother of
-    degree 2: a motion of constant angular acceleration passes unchanged), and its value at m = 0
-    is applied to T_i; the variance along those directions scales by the fit's factor for that
-    value (independent per-frame chain noise). The smoother acts only in the null space of the
-    image term, which the prior alone held.
-    Returns (T', cov') of the same shapes.
-    """
-    T_out, C_out = np.array(T, dtype=np.float64), np.array(cov, dtype=np.float64)
-    L = np.linalg.cholesky(cov_prior)
-    L_inv = np.linalg.inv(L)
-    pos = {int(f): n for n, f in enumerate(frames)}
-    for n, f in enumerate(frames):
-        lam, V = np.linalg.eigh(L_inv @ cov[n] @ L_inv.T)
-        Vu = V[:, lam > seen_ratio]
-        if Vu.shape[1] == 0:
-            continue
-        m = np.array([k for k in range(-window, window + 1) if int(f) + k in pos], dtype=np.float64)
-        if len(m) < 5 or m.min() >= 0 or m.max() <= 0:
-            continue                                       # a quadratic needs neighbours on both sides
-        js = [pos[int(f) + int(k)] for k in m]
-        P = L @ Vu @ Vu.T @ L_inv                          # projector onto the unobserved directions
-        z = geometry.pose_delta(T[js], T[n]) @ P.T         # (M, 6), 0 at m = 0
-        A = np.column_stack([np.ones_like(m), m, m * m])
-        AtA_inv = np.linalg.inv(A.T @ A)
-        coef = AtA_inv @ A.T @ z                           # local quadratic in time (Savitzky–Golay)
-        T_out[n] = geometry.perturb(T[n], coef[0])
-        lam2 = np.where(lam > seen_ratio, lam * AtA_inv[0, 0], lam)
-        C_out[n] = L @ V @ np.diag(lam2) @ V.T @ L.T
-    return T_out, C_out
+
+def _store(poses, covs, grp, obj, i, T_ref_obj, cov_ref, T_cam_ref):
+    """Write a pose of the group's reference frame and its covariance into every camera of the group."""
+    B = np.zeros((6, 6))
+    for k in grp:
+        R = T_cam_ref[k][:3, :3]
+        poses[k][obj][i] = T_cam_ref[k] @ T_ref_obj
+        B[:3, :3], B[3:, 3:] = R, R
+        covs[k][obj][i] = B @ cov_ref @ B.T
 
 
 def _smooth(rows, corrections, poses, session, groups, T_cam_ref, sigma):

@@ -30,14 +30,11 @@ Per view and object:
    for s = 0). The discrete posterior over ``distribution_length`` positions gives a mean offset
    μ (px, along the outward normal) and a variance σ² (px², at least SRT3D's floor
    1 / (2 atanh(2α)²) segments²).
-   At scale 1 (``edge``), each line's μ becomes ``edge_weight`` (¾) of the sub-pixel position of
-   the image's colour edge along it (:func:`edge_offsets`, RAPiD's moving-edge search) plus ¼ of
-   the region posterior's mean, where an edge is found within ``edge_max_jump_px`` of μ: a
-   histogram classifier's posterior moves by 0.1–0.5 px with the colours' overlap (dark nose cone
-   on the drape, bur on bone), which the maximum of a symmetrically blurred edge's gradient does
-   not; the edge, for its part, errs with the frame's aliasing and the shading at the rim (0.4 px
-   per line at the true pose on the sample frames, correlated along the contour), which the
-   region mean does not. The coarse scales keep the region posterior (its basin).
+   At scale 1 (``edge``), each line's μ is replaced by the sub-pixel position of the image's
+   colour edge along it (:func:`edge_offsets`, RAPiD's moving-edge search), where one is found
+   within ``edge_max_jump_px`` of μ: a histogram classifier's posterior moves by 0.1–0.5 px with the
+   colours' overlap (dark nose cone on the drape, bur on bone); the maximum of a symmetrically
+   blurred edge's gradient does not. The coarse scales keep the region posterior (its basin).
 4. **Newton step** (:func:`refine_pose`). The twist δ = [δt, δφ] of the reference pose
    T_ref_obj (:mod:`pipelines.geometry` perturbation: left, decoupled, reference-camera axes)
    minimises ½ Σ_lines (nᵀ(π(X(δ)) − c) − μ)² / (k σ²) + ½ (δ + δ₀)ᵀ Σ_p⁻¹ (δ + δ₀) over all
@@ -98,7 +95,6 @@ class RegionParams:
     edge_band_px: float = 8.0          # … up to this one (within the object / background run)
     edge_min_contrast: float = 12.0    # fg − bg colour distance (BGR levels) below which a line keeps the region mean
     edge_max_jump_px: float = 1.5      # an edge farther from the region mean is another edge: region mean kept
-    edge_weight: float = 0.75          # scale-1 offset: this share of the edge's, the rest the region mean's
 
     def __post_init__(self):
         if self.bins not in (2, 4, 8, 16, 32, 64):
@@ -109,8 +105,6 @@ class RegionParams:
             raise RefineError(f"amplitude: expected 0 < α < 0.5, got {self.amplitude}")
         if not self.schedule or any(not g or any(int(s) < 1 for s in g) for g in self.schedule):
             raise RefineError(f"schedule: expected groups of scales ≥ 1, got {self.schedule}")
-        if not 0.0 <= self.edge_weight <= 1.0:
-            raise RefineError(f"edge_weight: expected a share from 0 to 1, got {self.edge_weight}")
         if not (self.edge_sigma_px > 0 and self.edge_search_px > 0 and 0 < self.edge_plateau_px < self.edge_band_px):
             raise RefineError("edge: expected edge_sigma_px, edge_search_px > 0 and 0 < edge_plateau_px < edge_band_px")
 
@@ -552,8 +546,7 @@ def _stats_at(state, T, scale, params):
     if params.edge and scale == 1:
         e, ok = edge_offsets(state.image_f, moved, params, state.view.field)
         ok &= np.abs(e - st.mean) <= params.edge_max_jump_px
-        a = params.edge_weight
-        st.mean = np.where(ok, a * e + (1.0 - a) * st.mean, st.mean)
+        st.mean = np.where(ok, e, st.mean)
     return uv, J, st
 
 

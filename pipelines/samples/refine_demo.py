@@ -138,7 +138,8 @@ def stage_refine(run, ses, work, gt, session_yaml):
                             f"{b['iou']:.4f} → {a['iou']:.4f}", "", ""))
         st.images.append(os.path.relpath(out / "noisy" / "corrections.png", run.out))
         st.notes.append("The drill is a surface of revolution: its rotation about its own axis does not change the "
-                        "silhouette, so the prior alone holds it (the covariance shows it); the plain rotation error "
-                        "keeps that component of the chain noise. Refinement uses the label renderer's masks and "
-                        "depth (one projection code) and both stereo views at once.")
+                        "silhouette, so per frame the prior alone holds it (the covariance shows it); the fusion of "
+                        "each frame with its neighbours' quadratic fit (±4 frames) reduces that component of the chain "
+                        "noise. Refinement uses the label renderer's masks and depth (one projection code) and both "
+                        "stereo views at once.")
     return figures
