@@ -288,6 +288,26 @@ def test_tip_correction_brings_the_per_group_error_to_the_noise_prediction(rig_f
     assert np.abs(geometry.transform_points(T, rig.touch_src) - rig.touch_dst).max() < 1e-4
 
 
+def test_the_bag_pivot_leaves_out_broken_poses(rig_files, tmp_path):
+    """A pivot bag with NaN positions and non-unit quaternions among its poses: they are left out and
+    counted, as the live capture hides them, and the tip is the clean recording's."""
+    from pipelines.samples.capture_rig import PoseStream
+    rig, _, pivot_bag, d = rig_files
+    clean = rigs.pivot_poses()
+    p, q = clean.p.copy(), clean.q.copy()
+    p[[5, 50]] = np.nan
+    q[[7, 70, 170]] *= 1.5
+    broken = rigs.write_rig_bag(tmp_path / "broken.bag", pivot=PoseStream(clean.times, p, q))
+    out = quiet()
+    tip = pivot_from_bag(broken, TR, tmp_path / "tip.yaml", out=out)
+    assert "left out 5 pose(s) with a non-finite value or a non-unit quaternion" in out.getvalue()
+    keep = np.setdiff1d(np.arange(len(p)), [5, 50, 7, 70, 170])
+    from pipelines.calibration.pivot import pivot_calibration
+    want = pivot_calibration(np.array([geometry.pose_to_transform(p[i], q[i]) for i in keep]), method="robust")
+    assert np.allclose(tip.tip_offset, want.tip_offset, atol=1e-9)
+    assert np.linalg.norm(tip.tip_offset - rig.tip) < 3e-5
+
+
 def test_the_csv_goes_unchanged_through_register_evaluate_and_the_transform_into_a_scene(rig_files, tmp_path):
     from ambf_plugin.config import load_scene
     from pipelines.cli import main

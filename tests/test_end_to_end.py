@@ -111,8 +111,8 @@ def test_the_point_cloud_route_meets_its_targets_with_the_demos_own_calibration(
 
 def test_refinement_stage_improves_the_noisy_drill_and_keeps_the_clean_one(demo):
     """Issue 17's demo stage: with 0.3 mm / 0.2° chain noise the refined drill's median translation and
-    rotation errors are at most half the unrefined ones (measured 49 %, 34 %) and its IoU rises; without
-    added noise none of them is worse (measured 78 %, 99 %, IoU 0.977 → 0.995)."""
+    rotation errors are at most half the unrefined ones (measured 32 %, 29 %) and its IoU rises; without
+    added noise none of them is worse (measured 75 %, 97 %, IoU 0.977 → 0.997)."""
     from pipelines.samples.refine_demo import median_stats
     from pipelines.refine.refine_files import accuracy_vs_truth
     ses, work = demo["session"], demo["result"]["work"]

@@ -349,3 +349,22 @@ def test_the_temporal_fusion_acts_where_the_image_saw_little():
     moved = np.degrees(geometry.pose_error(T3, noisy)[1])
     assert moved[4:-4].max() < 0.02 * err(noisy).max()
     assert np.all(np.linalg.eigvalsh(C3) > 0)
+
+
+def test_the_temporal_fusion_fits_in_time():
+    """With an uneven frame rate (a dropped frame's gap) a roll quadratic in time passes the fusion
+    unchanged when the frames' times are given; fitted on frame indices it would be bent."""
+    from pipelines.refine.temporal import motion_covariance, smooth_in_time
+    frames = np.arange(20)
+    times = frames / 30.0 + np.where(frames >= 10, 1 / 30.0, 0.0)     # one frame dropped before frame 10
+    roll = np.radians(30.0 * times + 40.0 * times ** 2)
+    R0 = geometry.so3_exp([0.4, -0.3, 0.2])
+    T = np.array([geometry.make_transform(R0 @ geometry.so3_exp([0, 0, r]), [0.0, 0.0, 0.25]) for r in roll])
+    a = R0[:, 2]
+    C = np.diag([1e-5 ** 2] * 3 + [np.radians(0.005) ** 2] * 3)
+    C[3:, 3:] += np.radians(0.2) ** 2 * np.outer(a, a)
+    covs = np.repeat(C[None], len(frames), axis=0)
+    Q = motion_covariance(1e-4, 1e-4)
+    err = lambda X: np.degrees(geometry.pose_error(X, T)[1])          # noqa: E731
+    assert err(smooth_in_time(frames, T, covs, 4, Q, times=times)[0]).max() < 1e-6
+    assert err(smooth_in_time(frames, T, covs, 4, Q)[0]).max() > 1e-3

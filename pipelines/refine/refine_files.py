@@ -245,7 +245,8 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
                     continue
                 T = np.array([T_cam_ref[grp[0]] @ poses[grp[0]][obj][i] for i in keys])
                 C = np.array([corrections[(grp, obj, i)][1] for i in keys])
-                T2, C2 = smooth_in_time(np.array(keys), T, C, int(time_window), Q)       # reference camera frame
+                T2, C2 = smooth_in_time(np.array(keys), T, C, int(time_window), Q,      # reference camera frame
+                                        times=session.cameras[grp[0]].times[keys])
                 for n, i in enumerate(keys):
                     _store(poses, covs, grp, obj, i, T2[n], C2[n], T_cam_ref)
                     row_of[(grp, obj, i)].update(_sigmas(C2[n]))

@@ -26,17 +26,19 @@ def motion_covariance(sigma_mm: float = MOTION_SIGMA_MM, sigma_deg: float = MOTI
 
 
 def smooth_in_time(frames: np.ndarray, T: np.ndarray, cov: np.ndarray, window: int = TIME_WINDOW,
-                   motion_cov: np.ndarray = None):
+                   motion_cov: np.ndarray = None, times: np.ndarray = None):
     """Fuse each pose with the prediction of its neighbours in time, direction by direction in
     proportion to how well each is known.
 
     frames (F,) increasing frame indices; T (F, 4, 4) poses T_cam_obj (m); cov (F, 6, 6) their
     covariances (:mod:`pipelines.geometry` perturbation); window: half-width in frames;
     motion_cov (6, 6): covariance of the true motion about a quadratic in time over the window
-    (default :func:`motion_covariance`). Returns (T', cov') of the same shapes.
+    (default :func:`motion_covariance`); times (F,): the frames' times (s), the abscissa of the
+    fit (a dropped frame or an uneven rate then bends nothing); None: the frame indices. Returns
+    (T', cov') of the same shapes.
 
     Method: per frame i, the differences δ_j = pose_delta(T_j, T_i) of the other frames present
-    within ±window (at least 4, on both sides) are fitted by a quadratic in the frame offset (a
+    within ±window frames (at least 4, on both sides) are fitted by a quadratic in time (a
     Savitzky–Golay fit of degree 2, which a motion of constant acceleration passes unchanged); its
     value at the frame, x_p = Σ h_j δ_j, predicts the pose with covariance C_p = Σ h_j² C_j + Q
     (independent per-frame errors; Q = motion_cov). The prediction and the frame's own pose
@@ -51,11 +53,13 @@ def smooth_in_time(frames: np.ndarray, T: np.ndarray, cov: np.ndarray, window: i
     Q = motion_covariance() if motion_cov is None else np.asarray(motion_cov, dtype=np.float64)
     T_out, C_out = T.copy(), cov.copy()
     pos = {int(f): n for n, f in enumerate(frames)}
+    t = np.asarray(frames if times is None else times, dtype=np.float64)
     for n, f in enumerate(frames):
-        m = np.array([k for k in range(-window, window + 1) if k and int(f) + k in pos], dtype=np.float64)
-        if len(m) < 4 or m.min() > 0 or m.max() < 0:
+        js = [pos[int(f) + k] for k in range(-window, window + 1) if k and int(f) + k in pos]
+        m = t[js] - t[n]
+        if len(js) < 4 or m.min() > 0 or m.max() < 0:
             continue
-        js = [pos[int(f) + int(k)] for k in m]
+        m = m / np.abs(m).max()                                # the fit's weights do not depend on the scale
         A = np.column_stack([np.ones_like(m), m, m * m])
         h = np.linalg.solve(A.T @ A, A.T)[0]                   # the fit's value at offset 0
         x_p = h @ geometry.pose_delta(T[js], T[n])

@@ -273,6 +273,15 @@ def iter_bag_events(bag, topics, button_index=0):
         raise _with_stream_names(e, stream_of) from None
 
 
+def _unit_quaternion(p, q):
+    """q normalised when p and q are finite and |q| is within 1e-3 of 1 (a pose the live node
+    accepts), else None (the pose counts as hidden)."""
+    nq = float(np.linalg.norm(q))
+    if not (np.all(np.isfinite(p)) and np.isfinite(nq) and abs(nq - 1) <= 1e-3):
+        return None
+    return np.asarray(q, dtype=np.float64) / nq
+
+
 def feed(run: CaptureRun, t, stream, payload, tick_s=0.01, state=None):
     """Give one event to ``run`` (a pose, the button state: payloads as :func:`iter_bag_events`
     yields them), ticking its clock every ``tick_s`` of event time before it; ``state`` (a dict kept by the caller) holds the next tick time. Pose
@@ -287,11 +296,11 @@ def feed(run: CaptureRun, t, stream, payload, tick_s=0.01, state=None):
         run.button(t, *payload)
         return
     p, q, visible, stamp = payload
-    nq = float(np.linalg.norm(q))
-    if not (np.all(np.isfinite(p)) and np.isfinite(nq) and abs(nq - 1) <= 1e-3):
+    q_unit = _unit_quaternion(p, q)
+    if q_unit is None:
         visible = False
     else:
-        q = q / nq
+        q = q_unit
     if stream == "haptic":
         if visible:
             run.haptic(t, p, q, stamp=stamp)
@@ -345,9 +354,19 @@ def pivot_from_poses(T_tracker_marker, output, method="robust", tool_frame="mark
 
 
 def pivot_from_bag(bag, tracker, output, method="robust", tool_frame="marker", out=None):
-    """:func:`pivot_from_poses` on the visible poses of a PoseStamped topic of a bag."""
+    """:func:`pivot_from_poses` on the visible poses of a PoseStamped topic of a bag; poses with a
+    non-finite value or a quaternion whose norm is off by more than 1e-3 are left out as hidden
+    (as the live capture does) and counted."""
     from .. import geometry
-    T = [geometry.pose_to_transform(p, q) for _, _, (p, q, vis, _) in iter_bag_events(bag, {"tracker": tracker}) if vis]
+    T, bad = [], 0
+    for _, _, (p, q, vis, _) in iter_bag_events(bag, {"tracker": tracker}):
+        q_unit = _unit_quaternion(p, q) if vis else None
+        bad += bool(vis and q_unit is None)
+        if q_unit is not None:
+            T.append(geometry.pose_to_transform(p, q_unit))
+    if bad:
+        print(f"{bag}: topic {tracker!r}: left out {bad} pose(s) with a non-finite value or a non-unit quaternion",
+              file=out or sys.stdout)
     if not T:
         raise FileFormatError(bag, None, f"topic {tracker!r} holds no visible pose")
     return pivot_from_poses(np.array(T), output, method=method, tool_frame=tool_frame, out=out)

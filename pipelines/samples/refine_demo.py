@@ -66,6 +66,7 @@ def write_drill_chain(ses, work, gt, path) -> Path:
     """A chain YAML for T_left_drill: the hand-eye X (inverted), the microscope marker (mean of its
     static samples, inverted), one drill marker sample, the CAD marker → mesh transform (exact);
     tracker σ from the ground truth's noise model (what a user reads off the tracker's data sheet)."""
+    from .. import geometry
     from ..io import read_transform_yaml, read_tum
     noise = gt.get("tracker_noise", {})
     s_t = float(noise.get("translation_sigma_m_per_axis", 3e-5)) * 1e3
@@ -73,12 +74,14 @@ def write_drill_chain(ses, work, gt, path) -> Path:
     mic = read_tum(work / "tracker" / "drilling" / "Microscope.tum")
     drill = read_tum(work / "tracker" / "drilling" / "Drill.tum")
     cad = read_transform_yaml(ses / "cad" / "drill_marker_to_mesh.yaml")
-    n = max(len(mic.T), 1)
+    seen = mic.T[np.isfinite(mic.T).all(axis=(1, 2))]
+    n = len(seen)
+    T_mic = geometry.mean_pose(seen)[0]
     doc = {"units": "m", "description": "T_left_drill: camera → drill mesh (issue-3 chain, for ambfpp refine)",
            "links": [
                {"name": "hand_eye_X", "file": os.path.relpath(work / "calib" / "X_microscope_marker_left.yaml",
                                                                path.parent), "inverse": True},
-               {"name": "microscope_marker", "matrix": mic.T[0].tolist(), "inverse": True,
+               {"name": "microscope_marker", "matrix": T_mic.tolist(), "inverse": True,
                 "sigma_translation_mm": float(s_t / np.sqrt(n)), "sigma_rotation_deg": float(s_r / np.sqrt(n))},
                {"name": "drill_marker", "matrix": drill.T[len(drill.T) // 2].tolist(),
                 "sigma_translation_mm": s_t, "sigma_rotation_deg": s_r},
