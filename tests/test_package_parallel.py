@@ -243,8 +243,9 @@ def write_stereo_toy(root, n=3):
            "objects": {"drill": {"mesh": "meshes/drill.stl", "units": "mm", "id": 1,
                                  "keypoints": {"tip": [0.0, 0.0, ss.TIP_MM / 1e3]}},
                        "phantom": {"mesh": "meshes/phantom.ply", "units": "mm", "id": 2}}}
+    cams = {k: CameraModel(K[k], dist[k], W, H, name=k) for k in ("left", "right")}
     for key, T in (("left", np.eye(4)), ("right", T_right_left)):
-        write_camera_yaml(root / f"{key}.yaml", CameraModel(K[key], dist[key], W, H, name=key))
+        write_camera_yaml(root / f"{key}.yaml", cams[key])
         write_frames_csv(root / key / "frames.csv", [f"f{i:04d}.png" for i in range(n)], times)
         write_tum(root / f"{key}_drill.tum", times, T @ T_dr)
         write_tum(root / f"{key}_phantom.tum", times, T @ T_ph)
@@ -255,14 +256,9 @@ def write_stereo_toy(root, n=3):
     for key, i, fl in render_session(path, backend="raycast", progress=False):
         grey = np.where(fl.mask == 1, 200, np.where(fl.mask == 2, 110, 20)).astype(np.uint8)
         cv2.imwrite(str(root / key / f"f{i:04d}.png"), np.repeat(grey[:, :, None], 3, axis=2))
-    R, T = T_right_left[:3, :3], T_right_left[:3, 3]
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(K["left"], dist["left"], K["right"], dist["right"], (W, H), R,
-                                                T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
-    stereo = write_stereo_yaml(root / "stereo.yaml", {
-        "image_width": W, "image_height": H, "left_camera": "left", "right_camera": "right", "units": "m",
-        "R": R, "T": T, "T_right_left": T_right_left, "E": g.skew(T) @ R, "F": np.eye(3),
-        "baseline_m": float(np.linalg.norm(T)), "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q, "rms_px": 0.0,
-        "n_pairs": 0})
+    from pipelines.camera.calibrate import stereo_doc_from_cameras
+    stereo = write_stereo_yaml(root / "stereo.yaml", stereo_doc_from_cameras(cams["left"], cams["right"], T_right_left,
+                                                                             alpha=0))
     return path, stereo
 
 

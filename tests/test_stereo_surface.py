@@ -35,16 +35,9 @@ W, H = sc.IMAGE_SIZE
 
 # --------------------------------------------------------------------------- helpers
 def stereo_doc(left, right, T_left_right, alpha=-1.0):
-    """A stereo YAML document from true cameras, as ``calibrate stereo`` writes one (cv2.stereoRectify,
-    CALIB_ZERO_DISPARITY); R, T map left → right, so they are T_left_right inverted."""
-    T_rl = g.invert_transform(T_left_right)
-    R, T = T_rl[:3, :3].copy(), T_rl[:3, 3].reshape(3, 1).copy()
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, left.image_size, R, T,
-                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
-    return {"image_width": left.width, "image_height": left.height, "left_camera": left.name,
-            "right_camera": right.name, "units": "m", "R": R, "T": T.ravel(), "T_right_left": T_rl,
-            "E": g.skew(T.ravel()) @ R, "F": np.eye(3), "baseline_m": float(np.linalg.norm(T)), "R1": R1, "R2": R2,
-            "P1": P1, "P2": P2, "Q": Q, "rms_px": 0.0, "n_pairs": 0}
+    """A stereo YAML document from true cameras, as ``calibrate stereo`` writes one."""
+    from pipelines.camera.calibrate import stereo_doc_from_cameras
+    return stereo_doc_from_cameras(left, right, g.invert_transform(T_left_right), alpha)
 
 
 def rig_cameras():
@@ -465,3 +458,24 @@ def test_algorithm_checks_its_inputs(view):
     doc["P2"] = doc["P1"].copy()
     with pytest.raises(CameraError, match="horizontal"):
         ss.rectification_from_calibration(doc, v.cameras["left"], v.cameras["right"])
+
+
+def test_the_stereo_document_of_known_cameras(tmp_path):
+    """stereo_doc_from_cameras: F satisfies the epipolar constraint on the true projections of points
+    (pixels, 1e-9 of the image scale), the rectification is cv2.stereoRectify's, and the document goes
+    through write/read_stereo_yaml."""
+    from pipelines.camera.calibrate import stereo_doc_from_cameras
+    from pipelines.io import read_stereo_yaml
+    left, right = (CameraModel(c.K, np.zeros(5), W, H, name=n) for c, n in ((sc.LEFT, "left"), (sc.RIGHT, "right")))
+    T_rl = g.invert_transform(sc.T_LEFT_RIGHT)
+    doc = stereo_doc_from_cameras(left, right, T_rl)
+    X = np.random.default_rng(2).uniform([-0.02, -0.02, 0.2], [0.02, 0.02, 0.3], (50, 3))
+    xl = X @ left.K.T
+    xr = (g.transform_points(T_rl, X) @ right.K.T)
+    xl, xr = xl / xl[:, 2:], xr / xr[:, 2:]
+    assert np.abs(np.einsum("ni,ij,nj->n", xr, doc["F"], xl)).max() < 1e-9 * np.abs(doc["F"]).max() * W * W
+    R1 = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, (W, H), T_rl[:3, :3], T_rl[:3, 3].reshape(3, 1),
+                           flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)[0]
+    assert np.allclose(doc["R1"], R1) and doc["baseline_m"] == pytest.approx(np.linalg.norm(T_rl[:3, 3]))
+    back = read_stereo_yaml(write_stereo_yaml(tmp_path / "stereo.yaml", doc))
+    assert np.allclose(np.asarray(back["T_right_left"]), T_rl) and np.allclose(np.asarray(back["P2"]), doc["P2"])

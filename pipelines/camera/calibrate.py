@@ -887,6 +887,24 @@ def extrinsic_covariance(obj, img_left, img_right, left, right, T_left_right, T_
     return sigma2 * np.linalg.inv(H_ee), float(np.sqrt(sigma2))
 
 
+def stereo_doc_from_cameras(left: CameraModel, right: CameraModel, T_right_left: np.ndarray, alpha: float = -1.0) -> dict:
+    """The stereo YAML document (:mod:`pipelines.io.stereo_yaml`) of two known cameras and their
+    extrinsics, as ``calibrate stereo`` writes one for a calibration: R, T of T_right_left (m),
+    E = [T]ₓ R, F = K_r⁻ᵀ E K_l⁻¹, rectification by ``cv2.stereoRectify`` (CALIB_ZERO_DISPARITY,
+    ``alpha``), rms 0 and no pairs. For synthetic rigs and ground truth, where nothing was
+    calibrated."""
+    import cv2
+    T_rl = geometry.check_transform(T_right_left, name="T_right_left")
+    R, t = T_rl[:3, :3].copy(), T_rl[:3, 3].copy()
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, (left.width, left.height), R,
+                                                t.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
+    E = geometry.skew(t) @ R
+    return {"image_width": left.width, "image_height": left.height, "left_camera": left.name,
+            "right_camera": right.name, "units": "m", "R": R, "T": t, "T_right_left": T_rl, "E": E,
+            "F": np.linalg.inv(right.K).T @ E @ np.linalg.inv(left.K), "baseline_m": float(np.linalg.norm(t)),
+            "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q, "rms_px": 0.0, "n_pairs": 0}
+
+
 def calibrate_stereo_pair(det_left, det_right, mono_left, mono_right, options=None):
     """Stereo calibration of two calibrated cameras from paired detections.
 

@@ -22,6 +22,7 @@ def truth_stereo_session(sample, root, n_frames=14) -> Path:
     import csv
     import cv2
     from .. import geometry
+    from ..camera.calibrate import stereo_doc_from_cameras
     from ..io import read_camera_yaml, read_tum, write_frames_csv
     from ..io.stereo_yaml import write_stereo_yaml
     from ..io.tum import poses_at_times
@@ -42,15 +43,7 @@ def truth_stereo_session(sample, root, n_frames=14) -> Path:
         write_frames_csv(root / cam / "frames.csv", files, times[pick])
     L, R = (read_camera_yaml(sample / "ground_truth" / f"{c}.yaml") for c in ("left", "right"))
     T_rl = geometry.invert_transform(np.array(gt["T_left_right"], float))
-    t = T_rl[:3, 3]
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(L.K, L.dist, R.K, R.dist, (L.width, L.height), T_rl[:3, :3],
-                                                t.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
-    E = geometry.skew(t) @ T_rl[:3, :3]
-    write_stereo_yaml(root / "stereo.yaml", {
-        "image_width": L.width, "image_height": L.height, "left_camera": L.name, "right_camera": R.name, "units": "m",
-        "R": T_rl[:3, :3], "T": t, "T_right_left": T_rl, "E": E, "F": np.linalg.inv(R.K).T @ E @ np.linalg.inv(L.K),
-        "baseline_m": float(np.linalg.norm(t)), "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q, "rms_px": 0.0,
-        "n_pairs": 0})
+    write_stereo_yaml(root / "stereo.yaml", stereo_doc_from_cameras(L, R, T_rl, alpha=0))
     doc = {"name": "sample_drilling_truth",
            "cameras": {c: {"camera": str(sample / "ground_truth" / f"{c}.yaml"), "frames": str(root / c / "frames.csv")}
                        for c in ("left", "right")},
