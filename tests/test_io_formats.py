@@ -405,6 +405,21 @@ def test_session_yaml_writer_and_reader_round_trip(tmp_path):
     assert again.objects["drill"].keypoints["tip"].tolist() == first.objects["drill"].keypoints["tip"].tolist()
 
 
+def test_a_session_document_copied_elsewhere_names_the_same_files(tmp_path):
+    """read_session_doc makes every file path absolute (the files exist), and the copy written in
+    another folder reads back as the same session (paths relative to the new file)."""
+    path, _ = _session_doc(tmp_path / "src")
+    doc = io.read_session_doc(path.parent)
+    files = [doc["cameras"]["left"]["camera"], doc["cameras"]["left"]["frames"], *doc["poses"]["left"].values(),
+             *(o["mesh"] for o in doc["objects"].values())]
+    assert all(os.path.isabs(f) and os.path.exists(f) for f in files)
+    copy = io.write_session_yaml(tmp_path / "elsewhere" / "deeper" / "session.yaml", doc)
+    assert yaml.safe_load(open(copy))["cameras"]["left"]["camera"].startswith("../../src/")
+    a, b = io.read_session(path), io.read_session(copy)
+    assert a.cameras["left"].files == b.cameras["left"].files and a.objects["drill"].mesh == b.objects["drill"].mesh
+    assert np.array_equal(a.cameras["left"].poses["drill"], b.cameras["left"].poses["drill"], equal_nan=True)
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d["cameras"].update({"../escape": d["cameras"]["left"]}), "cameras.../escape: expected a plain camera key"),
     (lambda d: d["objects"].update({"a/b": dict(d["objects"]["drill"], id=9)}), "objects.a/b: expected a plain object name"),

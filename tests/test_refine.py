@@ -16,7 +16,7 @@ import yaml
 from pipelines import geometry
 from pipelines.cli import main
 from pipelines.errors import AmbfppError, FileFormatError
-from pipelines.io import read_frames_csv, write_frames_csv
+from pipelines.io import read_frames_csv, read_session_doc, write_frames_csv
 from pipelines.refine import RefineError, RegionParams, View, refine_pose
 from pipelines.refine.refine_files import accuracy_vs_truth, add_chain_noise, refine_session
 from pipelines.refine.region import (Lines, color_histograms, contour_lines, edge_offsets, line_distributions,
@@ -40,23 +40,6 @@ def truth_session(sample, tmp_path_factory):
     path = truth_stereo_session(sample, root, N_FRAMES)
     truth = {c: sample / "ground_truth" / f"drilling_{c}_drill.tum" for c in ("left", "right")}
     return path, truth
-
-
-def _doc(path):
-    """The mapping of a session.yaml with its file paths made absolute (to write it elsewhere)."""
-    doc = yaml.safe_load(open(path))
-    root = path.parent
-
-    def ab(p):
-        return str((root / p).resolve())
-    for c in doc["cameras"].values():
-        c["camera"], c["frames"] = ab(c["camera"]), ab(c["frames"])
-    for o in doc["objects"].values():
-        o["mesh"] = ab(o["mesh"])
-    doc["poses"] = {k: {n: ab(p) for n, p in v.items()} for k, v in doc["poses"].items()}
-    if doc.get("stereo"):
-        doc["stereo"] = ab(doc["stereo"])
-    return doc
 
 
 def _medians(acc):
@@ -127,7 +110,7 @@ def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
     path, truth = truth_session
     s = read_session(path)
     T_rl = np.asarray(s.stereo["T_right_left"])
-    doc = _doc(path)
+    doc = read_session_doc(path)
     from pipelines.io import write_tum
     bias = np.r_[0.06e-3, -0.07e-3, 0.02e-3, np.radians([0.015, -0.01, 0.01])]
     for cam in ("left", "right"):
@@ -155,7 +138,7 @@ def test_occluded_frame_is_flagged_and_keeps_the_chain_pose(truth_session, tmp_p
     i = 3
     noisy = add_chain_noise(path, tmp_path / "noisy", "drill", 0.3, 0.2, seed=5)
     ns = read_session(noisy)
-    doc = _doc(noisy)
+    doc = read_session_doc(noisy)
     rng = np.random.default_rng(0)
     for cam in ("left", "right"):
         c = s.cameras[cam]
@@ -268,12 +251,12 @@ def test_bad_inputs(truth_session, tmp_path):
     path, _ = truth_session
     with pytest.raises(RefineError, match="no object 'saw'.*drill, phantom"):
         refine_session(path, tmp_path / "a", objects=["saw"], progress=False)
-    doc = _doc(path)
+    doc = read_session_doc(path)
     del doc["stereo"]
     mono = write_session_yaml(tmp_path / "mono" / "session.yaml", doc)
     with pytest.raises(RefineError, match="no stereo YAML"):
         refine_session(mono, tmp_path / "b", objects=["drill"], stereo=True, progress=False)
-    doc = _doc(path)
+    doc = read_session_doc(path)
     files, times = read_frames_csv(doc["cameras"]["left"]["frames"])
     files = [str(tmp_path / "missing.png") if k == 2 else str(f) for k, f in enumerate(files)]
     gone = write_frames_csv(tmp_path / "frames.csv", files, times)

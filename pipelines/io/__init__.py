@@ -38,7 +38,7 @@ from .frames import FRAMES_COLUMNS, FrameTimes, read_frame_times, read_frames_cs
 from .points import (PAIR_COLUMNS, POINT_COLUMNS, PointPairs, read_length_table, read_point_pairs, read_points,
                      write_point_pairs, write_points)
 from .session_yaml import (SESSION_SPEC, TIME_TOLERANCE_S, Session, SessionCamera, SessionObject, read_session,
-                           read_session_yaml, write_session_yaml)
+                           read_session_doc, read_session_yaml, write_session_yaml)
 from .spec import MAX_DEPTH, SpecError, load_yaml, read_spec, read_yaml_mapping
 from .stereo_yaml import STEREO_YAML_MATRICES, read_stereo_yaml, write_stereo_yaml
 from .transform_yaml import TRANSFORM_TYPES, TransformRecord, read_transform_yaml, write_transform_yaml, yaml_matrix
@@ -64,7 +64,7 @@ __all__ = [
     "PAIR_COLUMNS", "POINT_COLUMNS", "PointPairs", "read_length_table", "read_point_pairs", "read_points",
     "write_point_pairs", "write_points",
     "SESSION_SPEC", "TIME_TOLERANCE_S", "Session", "SessionCamera", "SessionObject", "read_session",
-    "read_session_yaml", "write_session_yaml",
+    "read_session_doc", "read_session_yaml", "write_session_yaml",
     "MAX_DEPTH", "SpecError", "load_yaml", "read_spec", "read_yaml_mapping",
     "STEREO_YAML_MATRICES", "read_stereo_yaml", "write_stereo_yaml",
     "TRANSFORM_TYPES", "TransformRecord", "read_transform_yaml", "write_transform_yaml", "yaml_matrix",

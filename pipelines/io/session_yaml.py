@@ -143,6 +143,29 @@ def read_session_yaml(path):
     return doc, lines
 
 
+def read_session_doc(path) -> dict:
+    """The checked mapping of a session.yaml (or of the session.yaml in folder ``path``) with every
+    file it names — cameras' ``camera`` and ``frames``, objects' ``mesh``, ``poses``, ``stereo`` —
+    made absolute against the file's folder: a copy to edit and write elsewhere with
+    :func:`write_session_yaml` (which makes them relative to the new file)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "session.yaml"
+    doc, _ = read_session_yaml(path)
+    root = path.parent.resolve()
+
+    def absolute(p):
+        return p if os.path.isabs(p) else os.fspath((root / p).resolve())
+    out = dict(doc)
+    out["cameras"] = {k: {**c, "camera": absolute(c["camera"]), "frames": absolute(c["frames"])}
+                      for k, c in doc["cameras"].items()}
+    out["objects"] = {n: {**o, "mesh": absolute(o["mesh"])} for n, o in doc["objects"].items()}
+    out["poses"] = {k: {n: absolute(p) for n, p in v.items()} for k, v in doc.get("poses", {}).items()}
+    if doc.get("stereo"):
+        out["stereo"] = absolute(doc["stereo"])
+    return out
+
+
 def _file_hash(h, p):
     h.update(str(p.name).encode())
     h.update(p.read_bytes())

@@ -169,7 +169,7 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     motion_sigma_mm, motion_sigma_deg: per-axis σ of the motion about that quadratic. Returns
     :class:`RefineResult`.
     """
-    from ..io import atomic_write, npy_bytes, write_tum
+    from ..io import atomic_write, npy_bytes, read_session_doc, write_tum
     from ..render.labels import LOD_TOLERANCE_PX, LabelRenderer, cached_camera_plan, check_inputs
     from ..session import read_session, write_session_yaml
     t_start = time.perf_counter()
@@ -254,21 +254,8 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     out.mkdir(parents=True, exist_ok=True)
     (out / "poses").mkdir(exist_ok=True)
     (out / "covariance").mkdir(exist_ok=True)
-    from ..io.session_yaml import read_session_yaml
-    doc, _ = read_session_yaml(Path(session.root) / "session.yaml" if Path(session_yaml).is_dir()
-                               else Path(session_yaml))
-    src_root = Path(session.root).resolve()
-
-    def absolute(p):
-        return os.fspath((src_root / p).resolve()) if not os.path.isabs(p) else p
-
-    new = {"name": doc.get("name", session.name),
-           "cameras": {k: {"camera": absolute(c["camera"]), "frames": absolute(c["frames"]),
-                           "rectified": c.get("rectified", False)} for k, c in doc["cameras"].items()},
-           "objects": {n: {**o, "mesh": absolute(o["mesh"])} for n, o in doc["objects"].items()},
-           "poses": {}}
-    if doc.get("stereo"):
-        new["stereo"] = absolute(doc["stereo"])
+    new = read_session_doc(session_yaml)
+    new["poses"] = {}
     for k, c in session.cameras.items():
         new["poses"][k] = {}
         for n in names:
@@ -454,27 +441,14 @@ def add_chain_noise(session_yaml, out_dir, obj, sigma_mm, sigma_deg, seed=0) -> 
     camera's frame; the stereo YAML's T_right_left carries it to the right camera, other cameras
     get their own draw) with ``numpy.random.default_rng(seed)``. For measuring what refinement
     removes (the demo, the benchmark, the tests). Returns the new session.yaml."""
-    from ..io import write_tum
-    from ..io.session_yaml import read_session_yaml
+    from ..io import read_session_doc, write_tum
     from ..session import read_session, write_session_yaml
     session = read_session(session_yaml)
     if obj not in session.objects:
         raise RefineError(f"no object {obj!r} in session {session.name} (objects: {', '.join(session.objects)})")
     out = Path(out_dir)
     (out / "poses").mkdir(parents=True, exist_ok=True)
-    path = Path(session_yaml)
-    doc, _ = read_session_yaml(path / "session.yaml" if path.is_dir() else path)
-    root = Path(session.root).resolve()
-
-    def absolute(p):
-        return os.fspath((root / p).resolve()) if not os.path.isabs(p) else p
-    new = {"name": doc.get("name", session.name),
-           "cameras": {k: {**c, "camera": absolute(c["camera"]), "frames": absolute(c["frames"])}
-                       for k, c in doc["cameras"].items()},
-           "objects": {n: {**o, "mesh": absolute(o["mesh"])} for n, o in doc["objects"].items()},
-           "poses": {k: {n: absolute(p) for n, p in v.items()} for k, v in doc["poses"].items()}}
-    if doc.get("stereo"):
-        new["stereo"] = absolute(doc["stereo"])
+    new = read_session_doc(session_yaml)
     rng = np.random.default_rng(seed)
     sig = np.r_[[float(sigma_mm) * 1e-3] * 3, [math.radians(float(sigma_deg))] * 3]
     pair = _stereo_pair(session)
