@@ -9,7 +9,6 @@ writes the files, :mod:`ambf_plugin.capture` feeds it live from ROS topics.
 * :func:`tip_positions` — the tip of a tracked stylus from marker poses and the marker-to-tip
   offset (the pivot calibration's ``p_tip``): ``p_tip_tracker = R_i p_tip + t_i``.
 * :func:`position_spread` — stillness: the RMS distance of positions from their mean (m).
-* :func:`average_positions` — the mean point of a still window (and the mean rotation).
 * :func:`point_leverages` — leverages h_ii of the affine design [src 1] (hat-matrix diagonal).
 * :func:`running_fit` — the fit of the pairs so far: error per group and the predicted error
   of the next point.
@@ -60,15 +59,6 @@ def position_spread(P: np.ndarray) -> float:
     if len(P) < 2:
         return 0.0
     return float(np.sqrt(np.mean(np.sum((P - P.mean(axis=0)) ** 2, axis=1))))
-
-
-def average_positions(P: np.ndarray, q_xyzw=None):
-    """Mean position (3,) of P (N, 3) metres and, with ``q_xyzw`` (N, 4), the mean rotation
-    (chordal quaternion mean, :func:`pipelines.geometry.average_quaternions`; xyzw, w >= 0), else None."""
-    P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
-    if not len(P):
-        raise RegistrationError("average_positions: no samples")
-    return P.mean(axis=0), (None if q_xyzw is None else geometry.average_quaternions(q_xyzw))
 
 
 def point_leverages(src: np.ndarray, query=None) -> np.ndarray:
