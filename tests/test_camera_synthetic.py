@@ -179,7 +179,7 @@ def test_parallel_detection_keeps_order_and_warns_per_view(tmp_path):
     with pytest.warns(CameraWarning) as record:
         two = detect_views(views, CHARUCO, workers=2, overlay_dir=tmp_path / "ov", progress=False)
     assert [str(w.message) for w in record] == ["small: image size 320×240 differs from 640×480",
-                                               f"gone: unreadable ({tmp_path / 'gone.png'}: no such file)"]
+                                               f"gone: unreadable ({tmp_path / 'gone.png'}: no such image file)"]
     with pytest.warns(CameraWarning):
         one = detect_views(views, CHARUCO, workers=1, progress=False)
     assert [d.name for d in two.detections] == [v.name for v in views]

@@ -554,3 +554,30 @@ def test_a_bag_damaged_in_the_middle_is_one_line(tmp_path):
     cut = tmp_path / "cut.bag"
     cut.write_bytes(p.read_bytes()[:middle])
     raises_at(lambda: bag.bag_topics(cut), cut, None, "not a readable ROS 1 bag")
+
+
+# --------------------------------------------------------------------------- images
+def test_image_files_read_as_8_bit_in_the_colour_asked_for(tmp_path):
+    """read_image: a 16-bit gray PNG keeps its high byte, a BGRA PNG drops alpha, "bgr" / "gray" convert as
+    cv2.cvtColor does, and a missing, empty, non-image, float or wrongly sized file names itself."""
+    import cv2
+    from pipelines.io.image import read_image
+    rng = np.random.default_rng(4)
+    g16 = rng.integers(0, 65535, (12, 16), dtype=np.uint16)
+    cv2.imwrite(str(tmp_path / "g16.png"), g16)
+    assert np.array_equal(read_image(tmp_path / "g16.png"), (g16 >> 8).astype(np.uint8))
+    bgra = rng.integers(0, 255, (12, 16, 4), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "bgra.png"), bgra)
+    assert np.array_equal(read_image(tmp_path / "bgra.png", "bgr"), bgra[:, :, :3])
+    assert np.array_equal(read_image(tmp_path / "bgra.png", "gray"), cv2.cvtColor(bgra[:, :, :3], cv2.COLOR_BGR2GRAY))
+    assert read_image(tmp_path / "g16.png", "bgr").shape == (12, 16, 3)
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "text.png").write_text("hello")
+    cv2.imwrite(str(tmp_path / "float.tiff"), np.zeros((4, 4), np.float32))
+    for name, message in (("none.png", "no such image file"), ("empty.png", "not a readable image"),
+                          ("text.png", "not a readable image"), ("float.tiff", "expected an 8- or 16-bit")):
+        with pytest.raises(FileFormatError, match=message) as e:
+            read_image(tmp_path / name)
+        assert name in str(e.value)
+    with pytest.raises(FileFormatError, match="image is 16×12 px, expected 640×480 px"):
+        read_image(tmp_path / "bgra.png", size=(640, 480))

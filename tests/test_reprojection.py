@@ -152,9 +152,9 @@ def test_board_poses_by_pnp(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("bad, fragment", [
-    ("frames/none.png", "no such file"),                       # missing
+    ("frames/none.png", "no such image file"),                 # missing
     ("/etc/passwd", "not a readable image"),                    # outside the folder, not an image
-    ("../../x.png", "no such file"),
+    ("../../x.png", "no such image file"),
     ("frames\\f1.png", "a Windows path? use / as the separator"),
     ("corrupt", "not a readable image"),                        # the file is there but damaged
     ("empty", "not a readable image"),                          # 0 bytes

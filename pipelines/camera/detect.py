@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CameraError
+from ..errors import CameraError, FileFormatError
 from ..io import atomic_write
 
 #: fewest ChArUco corners a view must show to be used
@@ -215,7 +215,7 @@ def _detect_one(view, board, overlay_dir):
     import cv2
     try:
         gray = view.load_gray()
-    except CameraError as e:
+    except (CameraError, FileFormatError) as e:
         return Detection(view.name, warning=f"unreadable ({e})", stamp=view.stamp)
     size = (gray.shape[1], gray.shape[0])
     try:

@@ -21,8 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CameraError
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
+from ..io.image import IMAGE_SUFFIXES, read_image
 
 
 @dataclass
@@ -37,17 +36,15 @@ class View:
     stamp: float = None
 
     def load_gray(self):
-        """The view as an 8-bit gray image (H, W); raises CameraError when it cannot be read."""
+        """The view as an 8-bit gray image (H, W); raises FileFormatError naming the file when it
+        cannot be read (:func:`pipelines.io.image.read_image`), CameraError for an image in memory
+        that is not one."""
         import cv2
         img = self.image
         if img is None:
             if self.path is None:
                 raise CameraError(f"{self.name}: neither a path nor an image")
-            if not Path(self.path).is_file():
-                raise CameraError(f"{self.path}: no such file")
-            img = cv2.imread(str(self.path), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise CameraError(f"{self.path}: not a readable image")
+            img = read_image(self.path, "gray")
         img = np.asarray(img)
         if img.dtype == np.uint16:
             img = (img >> 8).astype(np.uint8)

@@ -25,7 +25,8 @@ import numpy as np
 
 from ..errors import CameraError, FileFormatError
 from ..io import atomic_write, npy_bytes, read_camera_yaml, read_frames_csv, read_stereo_yaml, write_cloud
-from .sources import IMAGE_SUFFIXES, list_images
+from ..io.image import IMAGE_SUFFIXES
+from .sources import list_images
 from .stereo_surface import StereoSurfaceOptions, preview_image, rectification_from_calibration, reconstruct_surface
 
 
@@ -48,25 +49,10 @@ def image_paths(path) -> list:
 
 
 def read_image(path, size=None) -> np.ndarray:
-    """An image file as uint8 (gray or BGR; 16-bit images keep their high byte). ``size`` (W, H):
-    the size it must have. Raises FileFormatError naming the file when it is missing, unreadable,
-    not 8/16-bit, or of another size."""
-    import cv2
-    path = Path(path)
-    if not path.is_file():
-        raise FileFormatError(path, None, "no such image file")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise FileFormatError(path, None, f"not a readable image (expected one of {', '.join(IMAGE_SUFFIXES)})")
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    if img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4))):
-        raise FileFormatError(path, None, f"expected an 8- or 16-bit gray or colour image, got {img.dtype} "
-                                          f"shape {img.shape}")
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    """An image file as uint8 (gray or BGR; :func:`pipelines.io.image.read_image`) of the stereo
+    calibration's ``size`` (W, H); FileFormatError naming the file otherwise."""
+    from ..io.image import read_image as read
+    img = read(path)
     if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
         raise FileFormatError(path, None, f"image is {img.shape[1]}×{img.shape[0]} px, the stereo calibration "
                                           f"{size[0]}×{size[1]} px: images and calibration must belong together")

@@ -171,6 +171,7 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     """
     from ..io import atomic_write, npy_bytes, read_session_doc, write_tum
     from ..render.labels import LOD_TOLERANCE_PX, LabelRenderer, cached_camera_plan, check_inputs
+    from ..render.overlay import read_frame
     from ..session import read_session, write_session_yaml
     t_start = time.perf_counter()
     params = params or RegionParams()
@@ -215,17 +216,13 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
     todo = {g: (range(n_frames[g]) if frames is None else [i for i in frames if 0 <= i < n_frames[g]]) for g in groups}
     bar = tqdm(total=sum(len(v) for v in todo.values()), disable=not progress, file=sys.stderr, unit="frame",
                desc="refine")
-    import cv2
     try:
         for grp in groups:
             ref = grp[0]
             for i in todo[grp]:
                 images = {}
                 for k in grp:
-                    img = cv2.imread(os.fspath(session.cameras[k].files[i]), cv2.IMREAD_COLOR)
-                    if img is None:
-                        raise RefineError(f"{session.cameras[k].files[i]}: cannot read the frame image")
-                    images[k] = img
+                    images[k] = read_frame(session.cameras[k].files[i])
                 for obj in objects:
                     rows.append(_refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Rimg,
                                             T_cam_ref, cov_prior, renderer, params, frame_seconds, corrections))

@@ -51,12 +51,10 @@ def draw_overlay(image, labels, thickness=1):
 
 
 def read_frame(path):
-    """A frame image as uint8 BGR (H, W, 3); a missing or unreadable file raises RenderError."""
-    import cv2
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise RenderError(f"{path}: cannot read the frame image")
-    return img
+    """A frame image as uint8 BGR (H, W, 3); a missing or unreadable file raises FileFormatError
+    naming it (:func:`pipelines.io.image.read_image`)."""
+    from ..io.image import read_image
+    return read_image(path, "bgr")
 
 
 def write_png(path, image):
