@@ -314,7 +314,12 @@ def test_register_phantom_files_in_millimetres(mesh, points, tmp_path):
     assert_pose(res.T_tracker_phantom)
     rec = read_transform_yaml(tmp_path / "T_tracker_phantom.yaml")
     assert np.allclose(rec.matrix, res.T_tracker_phantom, atol=1e-12)
-    assert rec.extra["start"] == "landmarks"
+    assert rec.extra["start"] == "landmarks" and (rec.parent, rec.child) == ("tracker", "phantom")
+    # points digitised in a reference marker's frame (its "# frame:" comment): that frame is the parent
+    (tmp_path / "points.csv").write_text("# frame: phantom_marker\n# units: mm\nx,y,z\n" + body)
+    register_phantom_files(tmp_path / "points.csv", tmp_path / "phantom.stl", tmp_path / "landmarks.csv",
+                           mesh_units="mm", out_path=tmp_path / "T_ref_phantom.yaml")
+    assert read_transform_yaml(tmp_path / "T_ref_phantom.yaml").parent == "phantom_marker"
     line = res.summary()
     assert f"RMS distance {res.rms_m * 1e3:.3f} mm" in line and abs(res.rms_m - SIGMA) < 0.15 * SIGMA
     assert "100.0% of 280 points within 1.00 mm" in line and "1 of 1 starts agreed" in line

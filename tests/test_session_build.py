@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from conftest import random_transform
 from pipelines.errors import FileFormatError, RegistrationError
-from pipelines.io import (CameraModel, TransformRecord, read_points, read_tum, write_camera_yaml, write_transform_yaml,
-                          write_tum)
+from pipelines.io import (CameraModel, TransformRecord, read_points, read_points_frame, read_tum, write_camera_yaml,
+                          write_transform_yaml, write_tum)
 from pipelines.registration.digitize import digitize_files, digitize_points
 from pipelines.session import read_session
 from pipelines.geometry import mean_pose
@@ -142,6 +142,9 @@ def test_digitize_points_in_the_reference_frame(tmp_path):
     r = digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "pts.csv", tmp_path / "ref.tum")
     assert r.n_unpaired == n // 2 and "without a reference pose" in r.summary()
     np.testing.assert_allclose(read_points(tmp_path / "pts.csv"), surface[::2], atol=1e-12)
+    assert read_points_frame(tmp_path / "pts.csv") == "ref"            # the reference TUM's name
+    digitize_files(tmp_path / "ptr.tum", tmp_path / "tip.yaml", tmp_path / "pts_tracker.csv")
+    assert read_points_frame(tmp_path / "pts_tracker.csv") == "tracker"
     with pytest.raises(RegistrationError, match="within 1 ms"):
         digitize_points(t, T_ptr, tip, t + 0.5, np.repeat(T_ref[None], n, 0), max_dt=1e-3)
 

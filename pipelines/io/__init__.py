@@ -37,7 +37,7 @@ from .camera_yaml import (CAMERA_YAML_KEYS, DISTORTION_MODELS, REFUSED_MODELS, C
                           read_camera_yaml, write_camera_yaml)
 from .frames import FRAMES_COLUMNS, FrameTimes, read_frame_times, read_frames_csv, write_frames_csv
 from .points import (PAIR_COLUMNS, POINT_COLUMNS, PointPairs, read_length_table, read_point_pairs, read_points,
-                     write_point_pairs, write_points)
+                     read_points_frame, write_point_pairs, write_points)
 from .session_yaml import (SESSION_SPEC, TIME_TOLERANCE_S, Session, SessionCamera, SessionObject, read_session,
                            read_session_doc, read_session_yaml, write_session_yaml)
 from .spec import MAX_DEPTH, SpecError, load_yaml, read_spec, read_yaml_mapping
@@ -62,7 +62,7 @@ __all__ = [
     "CAMERA_YAML_KEYS", "DISTORTION_MODELS", "REFUSED_MODELS", "CameraModel", "check_camera_model",
     "read_camera_yaml", "write_camera_yaml",
     "FRAMES_COLUMNS", "FrameTimes", "read_frame_times", "read_frames_csv", "write_frames_csv",
-    "PAIR_COLUMNS", "POINT_COLUMNS", "PointPairs", "read_length_table", "read_point_pairs", "read_points",
+    "PAIR_COLUMNS", "POINT_COLUMNS", "PointPairs", "read_length_table", "read_point_pairs", "read_points", "read_points_frame",
     "write_point_pairs", "write_points",
     "SESSION_SPEC", "TIME_TOLERANCE_S", "Session", "SessionCamera", "SessionObject", "read_session",
     "read_session_doc", "read_session_yaml", "write_session_yaml",

@@ -4,8 +4,9 @@
   order, others ignored), one pair per row (:func:`read_point_pairs`, :func:`write_point_pairs`).
 * Points: header ``x,y,z`` (:func:`read_points`, :func:`write_points`).
 
-Metres unless a comment line ``# units: mm`` (or ``m``) comes before the header; other ``#``
-lines are comments. Every coordinate must be finite and within 1e4 m; a problem raises
+Metres unless a comment line ``# units: mm`` (or ``m``) comes before the header; a points CSV
+may name its frame in ``# frame: NAME`` (:func:`read_points_frame`); other ``#`` lines are
+comments. Every coordinate must be finite and within 1e4 m; a problem raises
 FileFormatError naming the file, the line and what was expected.
 """
 
@@ -16,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FileFormatError
-from .base import MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, parse_float, read_lines
+from .base import (MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, is_plain_name, parse_float,
+                   read_lines)
 
 PAIR_COLUMNS = ("src_x", "src_y", "src_z", "dst_x", "dst_y", "dst_z")
 POINT_COLUMNS = ("x", "y", "z")
@@ -100,6 +102,22 @@ def read_points(path):
     return read_length_table(path, POINT_COLUMNS)[0]
 
 
+def read_points_frame(path):
+    """The frame a points CSV declares in a ``# frame: NAME`` comment before its header (as
+    :func:`write_points` writes it), or None when it declares none. A name that is not a plain
+    name is a FileFormatError naming the line."""
+    for lineno, raw in enumerate(read_lines(path, "a CSV table"), 1):
+        s = raw.strip()
+        if s and not s.startswith("#"):
+            return None
+        key, _, value = s[1:].partition(":")
+        if key.strip().lower() == "frame":
+            if not is_plain_name(value.strip()):
+                raise FileFormatError(path, lineno, f"frame: expected a plain name, got {value.strip()!r}")
+            return value.strip()
+    return None
+
+
 def _check_writable(path, P, what):
     P = np.asarray(P, dtype=np.float64)
     if P.size and (not np.all(np.isfinite(P)) or np.abs(P).max() > MAX_ABS_COORDINATE_M):
@@ -108,13 +126,18 @@ def _check_writable(path, P, what):
     return P
 
 
-def write_points(path, P, comment=None):
+def write_points(path, P, comment=None, frame=None):
     """Write points (N, 3) metres as a CSV with header ``x,y,z`` (``# units: m``), which
-    :func:`read_points` reads; ``comment`` goes in '#' lines first."""
+    :func:`read_points` reads; ``comment`` goes in '#' lines first; ``frame``: the plain name of
+    the frame the points are in, written as ``# frame: NAME`` (:func:`read_points_frame`)."""
     P = _check_writable(path, np.asarray(P, dtype=np.float64).reshape(-1, 3), "points")
+    if frame is not None and not is_plain_name(frame):
+        raise FileFormatError(path, None, f"frame: expected a plain name, got {frame!r}")
     out = _io.StringIO()
     for c in (comment or "").splitlines():
         out.write(f"# {c}\n")
+    if frame is not None:
+        out.write(f"# frame: {frame}\n")
     out.write("# units: m\n")
     w = csv.writer(out, lineterminator="\n")
     w.writerow(POINT_COLUMNS)

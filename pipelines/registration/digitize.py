@@ -126,7 +126,7 @@ def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.
     """
     import csv
     import io as _io
-    from ..io import PointPairs, atomic_write, read_transform_yaml, write_point_pairs, write_points
+    from ..io import PointPairs, atomic_write, is_plain_name, read_transform_yaml, write_point_pairs, write_points
     from ..io import read_tum
 
     def visible(path):
@@ -137,12 +137,13 @@ def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.
         raise RegistrationError(f"{pointer_tum}: no visible pointer pose")
     tip = read_transform_yaml(tip_yaml).matrix[:3, 3]
     t_r, T_r = visible(reference_tum) if reference_tum else (None, None)
+    stem = Path(reference_tum).stem if reference_tum else None
     res = digitize_points(t_p, T_p, tip, t_r, T_r, max_dt,
-                          frame="tracker" if reference_tum is None else Path(reference_tum).stem)
+                          frame="tracker" if stem is None else (stem if is_plain_name(stem) else "reference"))
     where = f"digitised with {pointer_tum} (tip from {tip_yaml})" + (
         f" in the frame of {reference_tum}" if reference_tum else " in the tracker frame")
     if windows is None:
-        write_points(out_csv, res.points, comment=where)
+        write_points(out_csv, res.points, comment=where, frame=res.frame)
         return res
     wins = read_windows(windows)
     inside = [(res.times >= t0) & (res.times <= t1) for _, t0, t1 in wins]
@@ -150,7 +151,7 @@ def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.
         keep = np.any(inside, axis=0)
         if not keep.any():
             raise RegistrationError(f"{windows}: no digitised point lies inside the windows")
-        write_points(out_csv, res.points[keep], comment=f"{where}; inside the windows of {windows}")
+        write_points(out_csv, res.points[keep], comment=f"{where}; inside the windows of {windows}", frame=res.frame)
         return DigitizedPoints(res.points[keep], res.times[keep], res.n_unpaired, res.frame)
     empty = [name for (name, _, _), m in zip(wins, inside) if not m.any()]
     if empty:
@@ -166,7 +167,7 @@ def digitize_files(pointer_tum, tip_yaml, out_csv, reference_tum=None, max_dt=0.
         write_point_pairs(out_csv, PointPairs(np.array([model[n] for n in names]), P, np.array(names)))
     else:
         buf = _io.StringIO()
-        buf.write(f"# {where}; one mean point per window of {windows}\n# units: m\n")
+        buf.write(f"# {where}; one mean point per window of {windows}\n# frame: {res.frame}\n# units: m\n")
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(("name", "x", "y", "z"))
         w.writerows([n, *map(repr, map(float, p))] for n, p in zip(names, P))

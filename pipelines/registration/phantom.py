@@ -492,19 +492,20 @@ def register_phantom(points_tracker, mesh, landmarks=None, T_init=None, n_starts
 def register_phantom_files(points_path, mesh_path, landmarks_path=None, mesh_units="m", out_path=None, **options):
     """``ambfpp register phantom``: read the files, run :func:`register_phantom`, write the YAML.
 
-    points_path: points CSV (:func:`pipelines.io.read_points`, tracker frame); mesh_path: mesh file read
+    points_path: points CSV (:func:`pipelines.io.read_points`; in the tracker frame, or the frame its
+    ``# frame:`` comment names, e.g. a reference marker's: the YAML's parent); mesh_path: mesh file read
     by :func:`load_mesh` with ``mesh_units``; landmarks_path: optional paired-point CSV
     (:func:`pipelines.io.read_point_pairs`) with src = mesh coordinates and dst = tracker
     coordinates, both in the file's declared units; out_path: where to write the transform YAML
-    (``tracker`` → ``phantom``), or None. ``options`` go to :func:`register_phantom`.
+    (the points' frame, default ``tracker``, → ``phantom``), or None. ``options`` go to :func:`register_phantom`.
     Returns the :class:`PhantomResult`.
     """
-    from ..io import read_point_pairs, write_transform_yaml
+    from ..io import read_point_pairs, read_points_frame, write_transform_yaml
 
     points = read_points(points_path)
     mesh = load_mesh(mesh_path, units=mesh_units)
     landmarks = read_point_pairs(landmarks_path) if landmarks_path is not None else None
     result = register_phantom(points, mesh, landmarks=landmarks, **options)
     if out_path is not None:
-        write_transform_yaml(out_path, result.to_record("tracker", "phantom"))
+        write_transform_yaml(out_path, result.to_record(read_points_frame(points_path) or "tracker", "phantom"))
     return result
