@@ -389,6 +389,14 @@ def _sgbm_padded(matcher, left, right, min_d, num_d):
     return d[:, pl:pl + left.shape[1]]
 
 
+def _matches(keep, disparity):
+    """The kept pixels (rows, cols), the right-image column each matches (x − d, rounded) and
+    whether that column lies inside the image."""
+    rows, cols = np.nonzero(keep)
+    xr = np.rint(cols - disparity[rows, cols]).astype(np.int64)
+    return rows, cols, xr, (xr >= 0) & (xr < keep.shape[1])
+
+
 def match_pair(left: np.ndarray, right: np.ndarray, min_disparity: int, num_disparities: int,
                options: StereoSurfaceOptions = None, left_mask: np.ndarray = None,
                right_mask: np.ndarray = None) -> Disparity:
@@ -422,27 +430,21 @@ def match_pair(left: np.ndarray, right: np.ndarray, min_disparity: int, num_disp
         if inner[0] is not None:
             keep &= inner[0]
         if inner[1] is not None:
-            rows, cols = np.nonzero(keep)
-            xr = np.rint(cols - raw[rows, cols]).astype(np.int64)
-            ok = (xr >= 0) & (xr < L.shape[1])
+            rows, cols, xr, ok = _matches(keep, raw)
             ok[ok] = inner[1][rows[ok], xr[ok]]
             keep[rows[~ok], cols[~ok]] = False
     lr_diff = np.full(L.shape, np.nan, np.float32)
+    lr_rejected = np.zeros(L.shape, bool)
     if options.lr_max_diff_px is not None:
         dr16 = _sgbm_padded(m, np.ascontiguousarray(R[:, ::-1]), np.ascontiguousarray(L[:, ::-1]),
                             min_disparity, num_disparities)[:, ::-1]
         dr = np.where(dr16 > invalid, dr16.astype(np.float32) / DISP_SCALE, np.float32(np.nan))
-        H, W = L.shape
-        rows, cols = np.nonzero(keep)
-        xr = np.rint(cols - raw[rows, cols]).astype(np.int64)
-        inside = (xr >= 0) & (xr < W)
+        rows, cols, xr, inside = _matches(keep, raw)
         diff = np.full(rows.size, np.inf, np.float32)
         diff[inside] = np.abs(raw[rows[inside], cols[inside]] - dr[rows[inside], xr[inside]])
         diff[~np.isfinite(diff)] = np.inf
         lr_diff[rows, cols] = np.where(np.isfinite(diff), diff, np.nan)
         keep[rows, cols] = diff <= options.lr_max_diff_px
-    lr_rejected = np.zeros(L.shape, bool)
-    if options.lr_max_diff_px is not None:
         lr_rejected[rows, cols] = ~keep[rows, cols]
     d16 = np.where(keep, dl16, np.int16(invalid)).astype(np.int16)
     if options.speckle_window_px > 0:
