@@ -189,6 +189,10 @@ def test_cli_end_to_end(session, truth, surface_yaml, tmp_path, capsys):
                  str(surface_yaml), "--phantom", str(ph), "--window", str(t0), str(t0 + 0.6), "--parent", "mm",
                  "--child", "cam", "-o", str(tmp_path / "X2.yaml")]) == 0
     assert "share of phantom:" in capsys.readouterr().out
+    # a marker-frame registration given as --phantom: composed as asked, with a warning naming the way out
+    assert main(["calibrate", "hand-eye-from-phantom", "--rig", str(S / "Microscope.tum"), "--surface",
+                 str(surface_yaml), "--phantom", str(reg), "-o", str(tmp_path / "X3.yaml")]) == 0
+    assert "warning: " + str(reg) + ": parent frame 'phantom_marker', not 'tracker'" in capsys.readouterr().out
     rec2 = read_transform_yaml(tmp_path / "X2.yaml")
     assert (rec2.parent, rec2.child) == ("mm", "cam")
     dt, dr = geometry.pose_error(rec2.matrix, X_true)
@@ -215,6 +219,9 @@ def test_cli_bad_inputs(session, truth, surface_yaml, tmp_path, capsys):
                                                                           "covariance"),
         (["--rig", str(S / "Microscope.tum"), "--phantom-marker", str(S / "Phantom.tum")], "go together"),
         (["--rig", str(S / "Microscope.tum"), "--phantom", str(ph), "--window", "1", "2"], "in the window"),
+        (["--rig", str(S / "Microscope.tum"), "--phantom-marker", str(S / "Phantom.tum"), "--registration", str(ph)],
+         "ph.yaml: parent frame 'tracker': a registration in the tracker frame is T_tracker_phantom, give it as "
+         "--phantom"),
     ]
     import re
     for extra, message in cases:

@@ -9,7 +9,7 @@ optionally a hand-eye X YAML to compare with. Out: X's transform YAML with its c
 Every transform YAML must be rigid and carry a covariance.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ..errors import CalibrationError
 from ..io import read_transform_yaml, read_tum, write_transform_yaml
@@ -36,18 +36,21 @@ def _static_tum(path, window, name, limits):
 @dataclass
 class HandEyeFromPhantomRun:
     """What the workflow did: ``result`` (:class:`HandEyeFromPhantom`), the static poses
-    ``rig`` and ``phantom_marker`` (:class:`StaticPose` or None), ``out_path``."""
+    ``rig`` and ``phantom_marker`` (:class:`StaticPose` or None), ``out_path``, ``warnings``
+    (frame names that do not fit the inputs' roles)."""
 
     result: HandEyeFromPhantom
     rig: StaticPose
     phantom_marker: StaticPose
     out_path: str
+    warnings: list = field(default_factory=list)
 
     def summary(self):
         lines = [self.rig.summary("rig marker")]
         if self.phantom_marker is not None:
             lines.append(self.phantom_marker.summary("phantom marker"))
         lines += self.result.lines()
+        lines += [f"warning: {w}" for w in self.warnings]
         lines.append(f"wrote {self.out_path}")
         return "\n".join(lines)
 
@@ -76,13 +79,21 @@ def hand_eye_from_phantom_files(rig_tum, surface_yaml, out_path, phantom_yaml=No
     rig = _static_tum(rig_tum, window, "rig marker", limits)
     surface = _rigid_with_covariance(surface_yaml, "T_cam_phantom")
     marker = None
-    kw = {}
+    kw, warnings = {}, []
     if by_yaml:
         ph = _rigid_with_covariance(phantom_yaml, "T_tracker_phantom")
+        if ph.parent != "tracker":
+            warnings.append(f"{phantom_yaml}: parent frame {ph.parent!r}, not 'tracker': if the phantom was "
+                            "registered in a marker's frame (register digitize --reference), give --phantom-marker "
+                            f"MARKER.tum --registration {phantom_yaml} instead")
         T_ph, cov_ph = ph.matrix, ph.covariance
     else:
         marker = _static_tum(phantom_marker_tum, window, "phantom marker", limits)
         reg = _rigid_with_covariance(registration_yaml, "T_phantommarker_phantom")
+        if reg.parent == "tracker":
+            raise CalibrationError(f"{registration_yaml}: parent frame 'tracker': a registration in the tracker "
+                                   f"frame is T_tracker_phantom, give it as --phantom {registration_yaml} (or "
+                                   "digitise with --reference for a marker-frame registration)")
         T_ph, cov_ph = marker.T, marker.covariance
         kw = dict(T_marker_phantom=reg.matrix, cov_marker_phantom=reg.covariance)
     if hand_eye_yaml is not None:
@@ -91,4 +102,5 @@ def hand_eye_from_phantom_files(rig_tum, surface_yaml, out_path, phantom_yaml=No
     result = hand_eye_from_phantom(rig.T, rig.covariance, T_ph, cov_ph, surface.matrix, surface.covariance,
                                    frames=(parent, child), n_samples=n_samples, seed=seed, **kw)
     write_transform_yaml(out_path, result.to_record())
-    return HandEyeFromPhantomRun(result=result, rig=rig, phantom_marker=marker, out_path=str(out_path))
+    return HandEyeFromPhantomRun(result=result, rig=rig, phantom_marker=marker, out_path=str(out_path),
+                                 warnings=warnings)
