@@ -14,7 +14,8 @@ module                 format
 :mod:`.session_yaml`   session.yaml (read and write)
 :mod:`.mesh`           triangle meshes (STL, PLY, OBJ, OFF) through open3d
 :mod:`.cloud`          point clouds: PLY (ascii/binary), PCD (ascii/binary), NPY (N×3, N×4 with confidence)
-:mod:`.image`          image files (PNG, JPEG, … as OpenCV decodes them) read as 8-bit gray or BGR
+:mod:`.image`          image files (PNG, JPEG, … as OpenCV decodes them) read as 8-bit gray or BGR, and
+                       checked (size, depth, not cut short) without decoding
 :mod:`.bag`            ROS 1 bags and ROS 2 bag folders through rosbags' AnyReader
 :mod:`.spec`           the YAML loader and the declarative checker every YAML reader uses
 :mod:`.base`           atomic writes, text reading, number and name checks shared by all
