@@ -45,8 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import geometry
-from .region import (RefineError, RegionParams, View, color_histograms, contour_lines, posterior_image, rebuilt_rows,
-                     refine_pose)
+from .region import RefineError, RegionParams, View, posterior_image, rebuilt_rows, refine_pose
 from .temporal import MOTION_SIGMA_DEG, MOTION_SIGMA_MM, TIME_WINDOW, motion_covariance, smooth_in_time
 
 #: default prior: the chain noise the issue names (0.3 mm, 0.2° per axis)
@@ -310,9 +309,7 @@ def _refine_one(session, grp, ref, i, obj, names, images, poses, covs, plans, Ri
                 "rx_deg": math.degrees(d[3]), "ry_deg": math.degrees(d[4]), "rz_deg": math.degrees(d[5]),
                 "mahalanobis": res.mahalanobis, "n_lines": int(sum(res.n_lines)), "contrast": res.contrast,
                 "good_share": res.good_share, "variance_factor": res.variance_factor, **_sigmas(res.covariance)})
-    for v, (ids0, dep0), (ids1, _) in zip(views, renders_prior, renders_after):
-        lines = contour_lines(ids0, dep0, oid, v.K, v.dist, params.n_lines, params.border_px, params.blur_px)
-        model = color_histograms(v.image, lines, ids0, oid, params.bins, params.skip_px, params.band_px, 0)
+    for v, model, (ids0, _), (ids1, _) in zip(views, res.prior_models, renders_prior, renders_after):
         m0, m1 = ids0 == oid, ids1 == oid
         H, W = m0.shape
         rect = _rect([m0, m1], int(params.band_px), W, H)

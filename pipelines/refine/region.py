@@ -161,7 +161,9 @@ class RefineOutcome:
     reference frame); the prior's own where not refined; correction: pose_delta(T_estimate,
     T_prior) (6,); mahalanobis: √(correctionᵀ Σ_p⁻¹ correction); n_lines per view; contrast and
     good_share (final lines, all views); variance_factor k; refined (bool) and reason (text);
-    per_view: per view dict(n_lines, contrast, good_share); iterations: Newton steps made.
+    per_view: per view dict(n_lines, contrast, good_share); iterations: Newton steps made;
+    prior_models: per view the :class:`ColorModel` built at the prior's render (what the image's
+    own segmentation is judged with).
     """
 
     T: np.ndarray
@@ -177,6 +179,7 @@ class RefineOutcome:
     reason: str
     per_view: list = field(default_factory=list)
     iterations: int = 0
+    prior_models: list = field(default_factory=list)
 
 
 # --------------------------------------------------------------------------- lines
@@ -574,9 +577,10 @@ def refine_pose(views, T_prior, cov_prior, render, obj_id, params=None):
     except np.linalg.LinAlgError:
         raise RefineError("the prior covariance is singular; give every direction a σ > 0") from None
     T = T_prior.copy()
-    steps = 0
+    steps, prior_models = 0, None
     for group in params.schedule:
         states = [_prepare(v, T, ids, dep, obj_id, params) for v, (ids, dep) in zip(views, render(T))]
+        prior_models = prior_models or [s.model for s in states]
         if sum(len(s.lines) for s in states) < params.min_lines:
             break
         for scale in group:
@@ -593,7 +597,9 @@ def refine_pose(views, T_prior, cov_prior, render, obj_id, params=None):
             delta = -np.linalg.solve(Hm, b)
             T = geometry.perturb(T, delta)
             steps += 1
-    return _finish(views, T, T_prior, cov_prior, info_prior, render, obj_id, params, steps)
+    out = _finish(views, T, T_prior, cov_prior, info_prior, render, obj_id, params, steps)
+    out.prior_models = prior_models or []
+    return out
 
 
 def _finish(views, T, T_prior, cov_prior, info_prior, render, obj_id, params, steps):
