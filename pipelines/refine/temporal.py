@@ -45,8 +45,9 @@ def smooth_in_time(frames: np.ndarray, T: np.ndarray, cov: np.ndarray, window: i
     (δ = 0, covariance C_i) are combined as two independent Gaussian measurements:
     K = C_i (C_i + C_p)⁻¹, T_i' = T_i ⊕ K x_p, C_i' = C_i − K C_i. Where the image measured a
     direction well (C_i ≪ Q) the frame keeps its own value; where only the chain's prior held it
-    (C_i ≫ C_p) the prediction takes over and the variance falls by the fit's factor (0.34 of the
-    neighbours' for ±4 frames). A frame without neighbours on both sides is left as it is.
+    (C_i ≫ C_p) the prediction takes over: for ±4 frames its variance is 0.34 of the neighbours'
+    (Σh² = 708 / 2064) and the fused one about 0.26 of the frame's. A frame without neighbours on
+    both sides is left as it is.
     """
     T = np.asarray(T, dtype=np.float64)
     cov = np.asarray(cov, dtype=np.float64)
