@@ -29,8 +29,8 @@ import numpy as np
 from pipelines.errors import PluginError
 # the ROS-free half of the capture (the one import of pipelines.registration in ambf_plugin): what a
 # live capture feeds, and the bag captures that ``--bag`` runs instead
-from pipelines.registration.capture_files import (CaptureDisplay, CaptureRun, capture_pairs_bag, feed, joy_pressed,
-                                                  make_settings, pivot_from_bag, pivot_from_poses)
+from pipelines.registration.capture_files import (CaptureDisplay, CaptureRun, accepted_quaternion, capture_pairs_bag,
+                                                  feed, joy_pressed, make_settings, pivot_from_bag, pivot_from_poses)
 
 __all__ = ["LiveFeed", "capture_pairs_bag", "capture_pairs_live", "capture_pivot_live", "pivot_from_bag",
            "publish_transform", "tf_static_message"]
@@ -280,8 +280,9 @@ def capture_pivot_live(tracker, output, duration_s=None, method="robust", tool_f
 
     def keep(t, stream, payload):
         p, q, visible, _ = payload
-        if visible and abs(np.linalg.norm(q) - 1) <= 1e-3:
-            poses.append(geometry.pose_to_transform(p, q / np.linalg.norm(q)))
+        q = accepted_quaternion(p, q) if visible else None
+        if q is not None:
+            poses.append(geometry.pose_to_transform(p, q))
 
     collect = Collect()
     feed = LiveFeed(collect, {"tracker": tracker}, record=record, handler=keep)

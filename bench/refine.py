@@ -20,14 +20,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-#: the drill's tip keypoint (centre of the bur) in its mesh frame, m (sample session, cad/drill_keypoints.yaml)
-TIP_M = (0.0, 0.0, 0.15)
-
-
-def _medians(acc):
-    return {k: float(np.median(np.concatenate([a[k] for a in acc.values()])))
-            for k in ("translation_mm", "rotation_deg", "rotation_perp_deg", "point_mm", "iou")}
-
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -38,8 +30,10 @@ def main(argv=None):
     from pipelines.refine.refine_files import accuracy_vs_truth, add_chain_noise, refine_session
     from pipelines.render.labels import LabelRenderer, cached_camera_plan
     from pipelines.samples import rig_session
-    from pipelines.samples.refine_demo import truth_stereo_session
+    from pipelines.samples.refine_demo import median_stats, truth_stereo_session
     from pipelines.session import read_session
+    from pipelines.samples.rig.scene import DRILL_TIP_MM
+    tip = DRILL_TIP_MM * 1e-3                          # the bur centre in the drill's mesh frame, m
     sample = rig_session.ensure_sample_session()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -49,8 +43,8 @@ def main(argv=None):
         t0 = time.perf_counter()
         res = refine_session(noisy, tmp / "refined", objects=["drill"], progress=False)
         wall = time.perf_counter() - t0
-        before = _medians(accuracy_vs_truth(noisy, "drill", truth, point=TIP_M))
-        after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth, point=TIP_M))
+        before = median_stats(accuracy_vs_truth(noisy, "drill", truth, point=tip))
+        after = median_stats(accuracy_vs_truth(res.session_yaml, "drill", truth, point=tip))
         # one label render of the same stereo pairs, in the same process
         s = read_session(noisy)
         names = list(s.objects)

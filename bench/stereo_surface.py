@@ -27,16 +27,13 @@ import numpy as np
 
 from pipelines import geometry as g
 from pipelines.camera import stereo_surface as ss
+from pipelines.camera.calibrate import stereo_doc_from_cameras
 from pipelines.samples.surface_view import render_stereo_view
 
 
 def stereo_doc(left, right, T_left_right):
-    """The stereo YAML content of the true rig (R, T: left → right, CALIB_ZERO_DISPARITY)."""
-    T_rl = g.invert_transform(T_left_right)
-    R, T = T_rl[:3, :3].copy(), T_rl[:3, 3].reshape(3, 1).copy()
-    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, left.image_size, R, T,
-                                                flags=cv2.CALIB_ZERO_DISPARITY)
-    return {"image_width": left.width, "image_height": left.height, "R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q}
+    """The stereo YAML content of the true rig (as ``calibrate stereo`` writes it)."""
+    return stereo_doc_from_cameras(left, right, g.invert_transform(T_left_right))
 
 
 def errors_mm(surface, view):
@@ -54,14 +51,14 @@ def distance_table(distances, n_frames):
     for dist in distances:
         view = render_stereo_view(distance_m=dist, n_frames=n_frames, seed=0)
         cams = view.cameras
-        rect = ss.rectification_from_calibration(stereo_doc(cams["left"], cams["right"], view.T_left_right),
-                                                 cams["left"], cams["right"])
+        doc = stereo_doc(cams["left"], cams["right"], view.T_left_right)
+        rect = ss.rectification_from_calibration(doc, cams["left"], cams["right"])
         plain = ss.reconstruct_surface(rect, view.left[:1], view.right[:1], ss.StereoSurfaceOptions(refine=False))
         one = ss.reconstruct_surface(rect, view.left[:1], view.right[:1])
         med = ss.reconstruct_surface(rect, view.left, view.right, ss.StereoSurfaceOptions(combine="median"))
         mean = ss.reconstruct_surface(rect, view.left, view.right, ss.StereoSurfaceOptions(combine="mean_image"))
         zt = view.depth_left[view.phantom_mask_left]
-        cal = stereo_doc(cams["left"], cams["right"], view.T_left_right)["Q"]
+        cal = doc["Q"]
         d_cal = (cal[2, 3] / np.median(zt) - cal[3, 3]) / cal[3, 2]
         ep, e1, em, ea = errors_mm(plain, view), errors_mm(one, view), errors_mm(med, view), errors_mm(mean, view)
         on = view.phantom_mask_left[one.pixels[:, 1].astype(int), one.pixels[:, 0].astype(int)]

@@ -127,6 +127,14 @@ def check_covariance(C, size=6, tol=COVARIANCE_TOL, name="covariance"):
     return C
 
 
+def pose_covariance(sigma_translation_m, sigma_rotation_rad):
+    """Diagonal pose covariance (6, 6) — translation then rotation, m² and rad² — from per-axis
+    standard deviations (scalars, or (3,) each)."""
+    st = np.broadcast_to(np.asarray(sigma_translation_m, dtype=np.float64), (3,))
+    sr = np.broadcast_to(np.asarray(sigma_rotation_rad, dtype=np.float64), (3,))
+    return np.diag(np.concatenate([st, sr]) ** 2)
+
+
 class PoseSigmas:
     """Mixin for a result with a 6×6 pose ``covariance`` (translation then rotation, m and rad):
     the per-axis standard deviations."""

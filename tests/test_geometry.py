@@ -160,3 +160,8 @@ def test_perturbation_convention(rng):
     assert np.allclose(Tp[:3, :3], Rotation.from_rotvec(d[3:]).as_matrix() @ T[:3, :3])
     assert np.allclose(g.pose_delta(Tp, T), d, atol=1e-12)
     assert np.allclose(g.skew([1, 2, 3]) @ [4, 5, 6], np.cross([1, 2, 3], [4, 5, 6]))
+
+
+def test_pose_covariance_from_per_axis_sigmas():
+    C = g.pose_covariance([1e-3, 2e-3, 3e-3], 0.01)
+    assert np.array_equal(np.diag(C), [1e-6, 4e-6, 9e-6, 1e-4, 1e-4, 1e-4]) and np.count_nonzero(C - np.diag(np.diag(C))) == 0

@@ -21,6 +21,7 @@ from pipelines.refine import RefineError, RegionParams, View, refine_pose
 from pipelines.refine.refine_files import accuracy_vs_truth, add_chain_noise, refine_session
 from pipelines.refine.region import (Lines, color_histograms, contour_lines, edge_offsets, line_distributions,
                                      line_posteriors, rebuilt_rows)
+from pipelines.samples.refine_demo import median_stats
 from pipelines.session import read_session, write_session_yaml
 
 N_FRAMES = 14
@@ -42,11 +43,6 @@ def truth_session(sample, tmp_path_factory):
     return path, truth
 
 
-def _medians(acc):
-    return {k: float(np.median(np.concatenate([a[k] for a in acc.values()])))
-            for k in ("translation_mm", "rotation_deg", "rotation_perp_deg", "iou")}
-
-
 @pytest.fixture(scope="module")
 def noisy_run(truth_session, tmp_path_factory):
     path, truth = truth_session
@@ -54,8 +50,8 @@ def noisy_run(truth_session, tmp_path_factory):
     noisy = add_chain_noise(path, out / "session", "drill", 0.3, 0.2, seed=3)
     res = refine_session(noisy, out / "refined", objects=["drill"], prior_sigma_mm=0.3, prior_sigma_deg=0.2,
                          progress=False)
-    before = _medians(accuracy_vs_truth(noisy, "drill", truth))
-    after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth))
+    before = median_stats(accuracy_vs_truth(noisy, "drill", truth))
+    after = median_stats(accuracy_vs_truth(res.session_yaml, "drill", truth))
     return res, before, after, noisy
 
 
@@ -96,9 +92,12 @@ def test_outputs_read_back(noisy_run):
     assert np.all(var_axis[1:-1] < 0.5 * prior[3, 3]) and np.all(var_axis > 0.2 * prior[3, 3])
     assert np.all(np.trace(cov[ok][:, :3, :3], axis1=1, axis2=2) < 0.6 * np.trace(prior[:3, :3]))
     rows = list(csv.DictReader(open(res.out_dir / "refine.csv")))
-    assert len(rows) == len(L) and {r["status"] for r in rows} <= {"refined", "kept", "absent"}
+    assert len(rows) == len(L) and [r["status"] == "absent" for r in rows] == list(~ok)
     assert all(float(r["iou_after_left"]) >= float(r["iou_before_left"]) - 0.02 for r in rows if r["status"] == "refined")
-    assert (res.out_dir / "corrections.png").stat().st_size > 1000 and "refined" in (res.out_dir / "report.md").read_text()
+    n = res.counts("drill")["refined"]
+    assert n == sum(r["status"] == "refined" for r in rows)                 # the CSV says what the result says
+    assert (res.out_dir / "corrections.png").stat().st_size > 1000
+    assert f"drill: {n} frames refined" in (res.out_dir / "report.md").read_text()
 
 
 def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
@@ -123,8 +122,8 @@ def test_clean_chain_is_not_made_worse(truth_session, tmp_path):
     biased = write_session_yaml(tmp_path / "biased" / "session.yaml", doc)
     res = refine_session(biased, tmp_path / "out", objects=["drill"], prior_sigma_mm=0.05, prior_sigma_deg=0.03,
                          progress=False)
-    before = _medians(accuracy_vs_truth(biased, "drill", truth))
-    after = _medians(accuracy_vs_truth(res.session_yaml, "drill", truth))
+    before = median_stats(accuracy_vs_truth(biased, "drill", truth))
+    after = median_stats(accuracy_vs_truth(res.session_yaml, "drill", truth))
     assert res.counts("drill")["refined"] >= N_FRAMES - 1
     assert after["translation_mm"] <= before["translation_mm"]
     assert after["rotation_deg"] <= 1.1 * before["rotation_deg"]
@@ -164,7 +163,7 @@ def test_occluded_frame_is_flagged_and_keeps_the_chain_pose(truth_session, tmp_p
     assert np.allclose(out.cameras["left"].poses["drill"][i], ns.cameras["left"].poses["drill"][i], atol=1e-9)
     assert np.allclose(out.cameras["right"].poses["drill"][i], ns.cameras["right"].poses["drill"][i], atol=1e-9)
     assert not np.allclose(out.cameras["left"].poses["drill"][i + 1], ns.cameras["left"].poses["drill"][i + 1])
-    assert "kept" in (res.out_dir / "report.md").read_text()
+    assert f"- frame {i} drill: {row[i]['reason']}" in (res.out_dir / "report.md").read_text()
 
 
 def test_region_model_on_a_disc():
@@ -283,7 +282,9 @@ def test_cli(truth_session, tmp_path, capsys):
     rc = main(["refine", str(path), "--out", str(tmp_path / "out"), "--objects", "drill", "--chain", str(chain),
                "--no-progress"])
     text = capsys.readouterr().out
-    assert rc == 0 and "drill:" in text and "frames refined" in text and "views left/right" in text
+    assert rc == 0 and "views left/right" in text
+    import re
+    assert re.search(rf"drill: ({N_FRAMES - 1}|{N_FRAMES}) frames refined, [01] kept", text), text
     assert (tmp_path / "out" / "session.yaml").exists()
     rc = main(["refine", str(path), "--out", str(tmp_path / "o2"), "--objects", "saw", "--no-progress"])
     err = capsys.readouterr().err

@@ -70,7 +70,7 @@ class ChainLink:
         if not (np.all(np.isfinite(st)) and np.all(np.isfinite(sr)) and np.all(st >= 0) and np.all(sr >= 0)):
             raise CalibrationError(f"link {kw.get('name', 'link')!r}: sigmas must be finite and >= 0, got "
                                    f"translation {st.tolist()} m, rotation {sr.tolist()} rad")
-        return cls(matrix=matrix, covariance=np.diag(np.r_[st, sr] ** 2), **kw)
+        return cls(matrix=matrix, covariance=geometry.pose_covariance(st, sr), **kw)
 
     @classmethod
     def from_record(cls, record, name=None, inverse=False, source=""):

@@ -82,7 +82,7 @@ def synthetic_rig(n_poses: int = 15, sigma_rot_rad: float = 0.0, sigma_t_m: floa
         outliers[rng.choice(n_poses, k, replace=False)] = True
         E[outliers] = _corrupt(E[outliers], rng, k)
     return SyntheticRig(T_base_hand=H, T_cam_target=E, T_cam_target_true=E_true, X=X, Z=Z, outliers=outliers,
-                        noise_cov=np.diag([sigma_t_m ** 2] * 3 + [sigma_rot_rad ** 2] * 3))
+                        noise_cov=geometry.pose_covariance(sigma_t_m, sigma_rot_rad))
 
 
 def tracker_rig(n_poses: int = 300, sigma_t_m: float = 0.1e-3, sigma_rot_rad: float = np.radians(0.05),
@@ -128,4 +128,4 @@ def tracker_rig(n_poses: int = 300, sigma_t_m: float = 0.1e-3, sigma_rot_rad: fl
         M[outliers] = _corrupt(M[outliers], rng, k)
     return SyntheticRig(T_base_hand=H, T_cam_target=geometry.invert_transform(M),
                         T_cam_target_true=geometry.invert_transform(M_true), X=X, Z=Z, outliers=outliers,
-                        measured="target_cam", noise_cov=np.diag([sigma_t_m ** 2] * 3 + [sigma_rot_rad ** 2] * 3))
+                        measured="target_cam", noise_cov=geometry.pose_covariance(sigma_t_m, sigma_rot_rad))

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import CameraError, FileFormatError
 from ..io import atomic_write, npy_bytes, read_camera_yaml, read_frames_csv, read_stereo_yaml, write_cloud
-from ..io.image import IMAGE_SUFFIXES
+from ..io.image import IMAGE_SUFFIXES, write_png
 from .sources import list_images
 from .stereo_surface import StereoSurfaceOptions, preview_image, rectification_from_calibration, reconstruct_surface
 
@@ -92,7 +92,6 @@ def stereo_surface_files(left, right, stereo_path, camera_left_path, camera_righ
     Returns :class:`StereoSurfaceRun`. Raises FileFormatError / CameraError (nothing written) for
     unreadable or mismatched inputs and for a reconstruction without valid disparity.
     """
-    import cv2
     from tqdm import tqdm
     options = options or StereoSurfaceOptions()
     for p, what, suffixes in ((out_path, "cloud", (".ply", ".pcd", ".npy")), (depth_path, "depth map", (".npy",)),
@@ -123,8 +122,5 @@ def stereo_surface_files(left, right, stereo_path, camera_left_path, camera_righ
     if depth_path is not None:
         run.files["depth"] = atomic_write(depth_path, npy_bytes(surface.depth_map()))
     if preview_path is not None:
-        ok, png = cv2.imencode(".png", preview_image(lefts[0], surface))
-        if not ok:
-            raise CameraError(f"{preview_path}: cv2.imencode could not write the preview PNG")
-        run.files["preview"] = atomic_write(preview_path, png.tobytes())
+        run.files["preview"] = write_png(preview_path, preview_image(lefts[0], surface))
     return run

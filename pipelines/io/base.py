@@ -160,6 +160,16 @@ def parse_float(path, lineno, text, what):
     return value
 
 
+def check_writable_coordinates(path, P, what):
+    """``P`` as float64, or FileFormatError naming ``path`` when a coordinate (m) is not finite or
+    beyond :data:`MAX_ABS_COORDINATE_M` (nothing is written)."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.size and (not np.all(np.isfinite(P)) or np.abs(P).max() > MAX_ABS_COORDINATE_M):
+        raise FileFormatError(path, None, f"cannot write {what}: a coordinate is not finite or beyond "
+                                          f"{MAX_ABS_COORDINATE_M:g} m")
+    return P
+
+
 def check_coordinates(path, line, values, what, limit=MAX_ABS_COORDINATE_M):
     """Raise FileFormatError when a coordinate (metres) is not finite or beyond ``limit``."""
     a = np.asarray(values, dtype=np.float64)

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileFormatError
-from .base import MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, npy_bytes, read_bytes
+from .base import UNIT_SCALE, atomic_write, check_coordinates, check_writable_coordinates, npy_bytes, read_bytes
 
 #: point-cloud file types, by suffix
 CLOUD_SUFFIXES = (".ply", ".pcd", ".npy")
@@ -471,9 +471,7 @@ def write_cloud(path, points, confidence=None, colors=None):
     P = np.asarray(points, dtype=np.float64)
     if P.ndim != 2 or P.shape[1] != 3:
         raise FileFormatError(path, None, f"cannot write points of shape {P.shape}: expected (N, 3)")
-    if P.size and (not np.all(np.isfinite(P)) or np.abs(P).max() > MAX_ABS_COORDINATE_M):
-        raise FileFormatError(path, None, f"cannot write points: a coordinate is not finite or beyond "
-                                          f"{MAX_ABS_COORDINATE_M:g} m")
+    check_writable_coordinates(path, P, "points")
     if confidence is not None:
         confidence = np.asarray(confidence, dtype=np.float64).reshape(-1)
         if len(confidence) != len(P) or not np.all(np.isfinite(confidence)):

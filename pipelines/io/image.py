@@ -60,6 +60,17 @@ def read_image(path, color: str = "any", size=None) -> np.ndarray:
     return img
 
 
+def write_png(path, image: np.ndarray):
+    """Encode ``image`` (uint8 gray or BGR, or 16-bit) as PNG and write it atomically to ``path``
+    (nothing is left behind on failure); returns the path."""
+    import cv2
+    from .base import atomic_write
+    ok, buf = cv2.imencode(".png", np.asarray(image))
+    if not ok:
+        raise FileFormatError(path, None, "cv2.imencode could not encode the image as PNG")
+    return atomic_write(path, buf.tobytes())
+
+
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic), which carry the size
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import FileFormatError
-from .base import (MAX_ABS_COORDINATE_M, UNIT_SCALE, atomic_write, check_coordinates, is_plain_name, parse_float,
-                   read_lines)
+from .base import (UNIT_SCALE, atomic_write, check_coordinates, check_writable_coordinates, is_plain_name,
+                   parse_float, read_lines)
 
 PAIR_COLUMNS = ("src_x", "src_y", "src_z", "dst_x", "dst_y", "dst_z")
 POINT_COLUMNS = ("x", "y", "z")
@@ -118,19 +118,11 @@ def read_points_frame(path):
     return None
 
 
-def _check_writable(path, P, what):
-    P = np.asarray(P, dtype=np.float64)
-    if P.size and (not np.all(np.isfinite(P)) or np.abs(P).max() > MAX_ABS_COORDINATE_M):
-        raise FileFormatError(path, None, f"cannot write {what}: a coordinate is not finite or beyond "
-                                          f"{MAX_ABS_COORDINATE_M:g} m")
-    return P
-
-
 def write_points(path, P, comment=None, frame=None):
     """Write points (N, 3) metres as a CSV with header ``x,y,z`` (``# units: m``), which
     :func:`read_points` reads; ``comment`` goes in '#' lines first; ``frame``: the plain name of
     the frame the points are in, written as ``# frame: NAME`` (:func:`read_points_frame`)."""
-    P = _check_writable(path, np.asarray(P, dtype=np.float64).reshape(-1, 3), "points")
+    P = check_writable_coordinates(path, np.asarray(P, dtype=np.float64).reshape(-1, 3), "points")
     if frame is not None and not is_plain_name(frame):
         raise FileFormatError(path, None, f"frame: expected a plain name, got {frame!r}")
     out = _io.StringIO()
@@ -147,8 +139,8 @@ def write_points(path, P, comment=None, frame=None):
 
 def write_point_pairs(path, pairs):
     """Write :class:`PointPairs` as CSV in metres (with a ``group`` column if it has groups)."""
-    _check_writable(path, pairs.src, "point pairs")
-    _check_writable(path, pairs.dst, "point pairs")
+    check_writable_coordinates(path, pairs.src, "point pairs")
+    check_writable_coordinates(path, pairs.dst, "point pairs")
     out = _io.StringIO()
     out.write("# units: m\n")
     w = csv.writer(out, lineterminator="\n")

@@ -65,7 +65,6 @@ class RefineResult:
     pairs: list
     seconds: float
     frame_seconds: list = field(default_factory=list)
-    prior: np.ndarray = None
 
     def counts(self, obj=None):
         """{status: count} over the rows (of one object)."""
@@ -108,7 +107,7 @@ def prior_covariance(prior_sigma_mm=PRIOR_SIGMA_MM, prior_sigma_deg=PRIOR_SIGMA_
     s_t, s_r = float(prior_sigma_mm), float(prior_sigma_deg)
     if not (math.isfinite(s_t) and math.isfinite(s_r) and s_t > 0 and s_r > 0):
         raise RefineError(f"prior sigmas must be finite and > 0, got {prior_sigma_mm} mm, {prior_sigma_deg}°")
-    return np.diag([(s_t * 1e-3) ** 2] * 3 + [math.radians(s_r) ** 2] * 3)
+    return geometry.pose_covariance(s_t * 1e-3, math.radians(s_r))
 
 
 def _stereo_pair(session):
@@ -265,8 +264,8 @@ def refine_session(session_yaml, out_dir, objects=None, prior_sigma_mm=PRIOR_SIG
             atomic_write(out / "covariance" / f"{k}_{n}.npy", npy_bytes(covs[k][n]))
     out_yaml = write_session_yaml(out / "session.yaml", new)
     result = RefineResult(out, Path(out_yaml), rows, [tuple(g) for g in groups], time.perf_counter() - t_start,
-                          frame_seconds, cov_prior)
-    _write_report(result, session, list(session.cameras))
+                          frame_seconds)
+    _write_report(result, session, list(session.cameras))          # its summary line gives the time so far
     result.seconds = time.perf_counter() - t_start
     return result
 
@@ -481,9 +480,10 @@ def accuracy_vs_truth(session_yaml, obj, truth, truth_cameras=None, masks=True, 
     without its component about the object's z axis — the axis of a surface of revolution such
     as the drill), ``point_mm`` (the displacement of ``point`` (3,) m in the object frame, e.g. the
     drill's tip; NaN without one) and ``iou`` (NaN without masks)}."""
+    from ..analysis.end_to_end import pose_errors
     from ..io import read_camera_yaml, read_tum
     from ..io.tum import poses_at_times
-    from ..render.labels import LabelRenderer, camera_plan
+    from ..render.labels import LabelRenderer, cached_camera_plan
     from ..session import read_session
     session = read_session(session_yaml)
     if obj not in session.objects:
@@ -500,15 +500,15 @@ def accuracy_vs_truth(session_yaml, obj, truth, truth_cameras=None, masks=True, 
             T = c.poses[obj]
             ok = np.all(np.isfinite(T), axis=(1, 2)) & np.all(np.isfinite(Tt), axis=(1, 2))
             fr = np.flatnonzero(ok)
-            dt, dr = geometry.pose_error(T[ok], Tt[ok])
+            dt, dr, pt = pose_errors(T[ok], Tt[ok], point)
             d = geometry.pose_delta(T[ok], Tt[ok])[:, 3:]
             ax = Tt[ok][:, :3, 2]
             perp = d - ax * np.sum(ax * d, axis=1, keepdims=True)
             iou = np.full(len(fr), np.nan)
             if masks:
-                plan = camera_plan(c.model, c.rectified)
-                tplan = camera_plan(read_camera_yaml(truth_cameras[cam])) if truth_cameras and cam in truth_cameras \
-                    else plan
+                plan = cached_camera_plan(c.model, c.rectified).result()
+                tplan = cached_camera_plan(read_camera_yaml(truth_cameras[cam])).result() \
+                    if truth_cameras and cam in truth_cameras else plan
                 only = np.full((len(names), 4, 4), np.nan)
                 for j, i in enumerate(fr):
                     a, b = only.copy(), only.copy()
@@ -517,8 +517,7 @@ def accuracy_vs_truth(session_yaml, obj, truth, truth_cameras=None, masks=True, 
                     m2 = renderer.render(tplan, b).mask == session.objects[obj].id
                     u = np.count_nonzero(m1 | m2)
                     iou[j] = np.count_nonzero(m1 & m2) / u if u else np.nan
-            p = np.append(np.asarray(point, float), 1.0) if point is not None else None
-            pt = np.linalg.norm((T[ok] @ p - Tt[ok] @ p)[:, :3], axis=1) * 1e3 if p is not None else np.full(len(fr), np.nan)
+            pt = pt * 1e3 if pt is not None else np.full(len(fr), np.nan)
             out[cam] = {"frames": fr, "translation_mm": dt * 1e3, "rotation_deg": np.degrees(dr), "point_mm": pt,
                         "rotation_perp_deg": np.degrees(np.linalg.norm(perp, axis=1)), "iou": iou}
     finally:

@@ -246,22 +246,31 @@ def contour_lines(ids, depth, obj_id, K, dist, n_lines=300, border_px=4, blur_px
 
 
 def rebuilt_rows(image) -> int:
-    """Which rows of ``image`` (H, W[, C]) are a deinterlacer's rebuilt lines: 1 when every odd
-    interior row is the rounded mean of the even rows above and below it (the bottom field was
-    rebuilt from the top one, as :func:`pipelines.video.deinterlace.deinterlace` with keep='top'
-    does), 0 when every even interior row is that of the odd rows, else None. Returns the kept
-    field as :class:`View` takes it (0: even rows kept) or None."""
+    """The field a deinterlacer kept in ``image`` (H, W[, C]), as :class:`View` takes it: 0 when
+    every odd interior row is the rounded mean of the even rows above and below it (the even rows
+    kept, the odd ones rebuilt, as :func:`pipelines.video.deinterlace.deinterlace` with
+    keep='top' does), 1 when every even interior row is that of the odd rows, else None."""
     a = np.asarray(image)
     if a.ndim < 2 or a.shape[0] < 6:
         return None
-    f = a.astype(np.float64)
+    r = a[:4].astype(np.float64)
+    f = None
     for kept in (0, 1):
+        if not np.array_equal(r[kept + 1], np.rint(0.5 * (r[kept] + r[kept + 2]))):
+            continue                                   # one row decides most frames without the whole image
+        f = a.astype(np.float64) if f is None else f
         mid = f[kept + 1:-1:2]
         n = len(mid)
         guess = np.rint(0.5 * (f[kept:kept + 2 * n:2] + f[kept + 2:kept + 2 + 2 * n:2]))
         if n and np.array_equal(mid, guess) and not np.array_equal(f[kept::2][:n], mid):
             return kept
     return None
+
+
+def _posterior_table(h_f, h_b):
+    """p_f = h_f / (h_f + h_b) per colour bin (float32), 0.5 for colours neither histogram saw."""
+    tot = h_f + h_b
+    return np.where(tot > 0, h_f / np.where(tot > 0, tot, 1), 0.5).astype(np.float32)
 
 
 def _histogram_index(pixels, bins):
@@ -326,8 +335,7 @@ def color_histograms(image, lines, ids, obj_id, bins=16, skip_px=2.0, band_px=18
     glob = [c.sum(axis=0, dtype=np.float64) for c in counts]
     glob = [g / g.sum() if g.sum() > 0 else g for g in glob]
     if window <= 0:                       # global models only: one table for every line
-        tot = glob[0] + glob[1]
-        lut = np.where(tot > 0, glob[0] / np.where(tot > 0, tot, 1.0), 0.5).astype(np.float32)
+        lut = _posterior_table(glob[0], glob[1])
         return ColorModel(glob[0], glob[1], lut[None, :], bins)
     loc = []
     for c, g in zip(counts, glob):
@@ -337,8 +345,7 @@ def color_histograms(image, lines, ids, obj_id, bins=16, skip_px=2.0, band_px=18
         w = cs[hi] - cs[lo]
         tot = w.sum(axis=1, keepdims=True)
         loc.append(np.where(tot > 0, w / np.maximum(tot, 1), 0) + np.float32(blend) * g.astype(np.float32))
-    tot = loc[0] + loc[1]
-    local = np.where(tot > 0, loc[0] / np.where(tot > 0, tot, 1), np.float32(0.5)).astype(np.float32)
+    local = _posterior_table(loc[0], loc[1])
     return ColorModel(glob[0], glob[1], local, bins)
 
 
@@ -348,8 +355,7 @@ def posterior_image(image, h_f, h_b, bins=16, roi=None):
     (0.5 elsewhere)."""
     H, W = image.shape[:2]
     x0, y0, x1, y1 = (0, 0, W, H) if roi is None else roi
-    tot = h_f + h_b
-    lut = np.where(tot > 0, h_f / np.where(tot > 0, tot, 1.0), 0.5).astype(np.float32)
+    lut = _posterior_table(h_f, h_b)
     P = np.full((H, W), 0.5, np.float32)
     if x1 > x0 and y1 > y0:
         P[y0:y1, x0:x1] = lut[_histogram_index(image[y0:y1, x0:x1], bins)]

@@ -22,7 +22,7 @@ MOTION_SIGMA_DEG = 0.05
 
 def motion_covariance(sigma_mm: float = MOTION_SIGMA_MM, sigma_deg: float = MOTION_SIGMA_DEG) -> np.ndarray:
     """Diagonal (6, 6) covariance (m², rad²) of the motion model's error from per-axis σ in mm and °."""
-    return np.diag([(sigma_mm * 1e-3) ** 2] * 3 + [np.radians(sigma_deg) ** 2] * 3)
+    return geometry.pose_covariance(sigma_mm * 1e-3, np.radians(sigma_deg))
 
 
 def smooth_in_time(frames: np.ndarray, T: np.ndarray, cov: np.ndarray, window: int = TIME_WINDOW,

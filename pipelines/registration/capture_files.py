@@ -273,7 +273,7 @@ def iter_bag_events(bag, topics, button_index=0):
         raise _with_stream_names(e, stream_of) from None
 
 
-def _unit_quaternion(p, q):
+def accepted_quaternion(p: np.ndarray, q: np.ndarray):
     """q normalised when p and q are finite and |q| is within 1e-3 of 1 (a pose the live node
     accepts), else None (the pose counts as hidden)."""
     nq = float(np.linalg.norm(q))
@@ -296,7 +296,7 @@ def feed(run: CaptureRun, t, stream, payload, tick_s=0.01, state=None):
         run.button(t, *payload)
         return
     p, q, visible, stamp = payload
-    q_unit = _unit_quaternion(p, q)
+    q_unit = accepted_quaternion(p, q)
     if q_unit is None:
         visible = False
     else:
@@ -360,7 +360,7 @@ def pivot_from_bag(bag, tracker, output, method="robust", tool_frame="marker", o
     from .. import geometry
     T, bad = [], 0
     for _, _, (p, q, vis, _) in iter_bag_events(bag, {"tracker": tracker}):
-        q_unit = _unit_quaternion(p, q) if vis else None
+        q_unit = accepted_quaternion(p, q) if vis else None
         bad += bool(vis and q_unit is None)
         if q_unit is not None:
             T.append(geometry.pose_to_transform(p, q_unit))

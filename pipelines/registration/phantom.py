@@ -262,13 +262,19 @@ def so3_starts(n):
     return geometry.quat_to_matrix(q)
 
 
-def _check_points(points, model, tip_radius, max_span_ratio=1.5):
+def point_array(points, who: str) -> np.ndarray:
+    """``points`` as a float64 (N, 3) array, or RegistrationError starting with ``who``."""
     try:
         P = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError):
-        raise RegistrationError("phantom: points must be a numeric (N, 3) array") from None
+        raise RegistrationError(f"{who}: points must be a numeric (N, 3) array") from None
     if P.ndim != 2 or P.shape[1] != 3:
-        raise RegistrationError(f"phantom: points must be an (N, 3) array, got shape {P.shape}")
+        raise RegistrationError(f"{who}: points must be an (N, 3) array, got shape {P.shape}")
+    return P
+
+
+def _check_points(points, model, tip_radius, max_span_ratio=1.5):
+    P = point_array(points, "phantom")
     if len(P) < 6:
         raise RegistrationError(f"phantom: needs at least 6 surface points (one per degree of freedom), got {len(P)}")
     bad = np.flatnonzero(~np.isfinite(P).all(axis=1))
@@ -341,13 +347,13 @@ def _refine_exact(model, P, T_mesh_tracker, tip_radius, max_distance, iterations
     see :func:`_surface_fit`. Returns (T_mesh_tracker, the final _SurfaceFit)."""
     T = np.array(T_mesh_tracker)
 
-    def surface_fit(T):
+    def surface_fit(T, y):
         where = (geometry.transform_points(T, view[0]), view[1]) if view is not None else ()
-        return _surface_fit(model, geometry.transform_points(T, P), tip_radius, *where)
+        return _surface_fit(model, y, tip_radius, *where)
 
     for _ in range(iterations):
         y = geometry.transform_points(T, P)
-        fit = surface_fit(T)
+        fit = surface_fit(T, y)
         use = (np.abs(fit.residuals) <= max_distance) & fit.usable
         if use.sum() < 6:
             return T, fit
@@ -360,7 +366,7 @@ def _refine_exact(model, P, T_mesh_tracker, tip_radius, max_distance, iterations
         T = dT @ T
         if np.linalg.norm(step[:3]) < 1e-9 and np.linalg.norm(step[3:]) < 1e-9:
             break
-    return T, surface_fit(T)
+    return T, surface_fit(T, geometry.transform_points(T, P))
 
 
 def _pose_covariance(P, fit, T_mesh_tracker, inliers, sandwich=False):

@@ -39,7 +39,8 @@ import numpy as np
 from .. import geometry
 from ..errors import RegistrationError
 from ..io import TransformRecord
-from .phantom import PhantomResult, ambiguity_warning, default_schedule, prepare_phantom, register_phantom
+from .phantom import (PhantomResult, ambiguity_warning, default_schedule, point_array, prepare_phantom,
+                      register_phantom)
 
 #: fewest points (after downsampling) a cloud must keep
 MIN_POINTS = 30
@@ -145,12 +146,7 @@ def _robust_diagonal(P):
 
 
 def _check_cloud(points, confidence):
-    try:
-        P = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise RegistrationError("surface: points must be a numeric (N, 3) array") from None
-    if P.ndim != 2 or P.shape[1] != 3:
-        raise RegistrationError(f"surface: points must be an (N, 3) array, got shape {P.shape}")
+    P = point_array(points, "surface")
     if len(P) == 0:
         raise RegistrationError("surface: the cloud is empty (no points)")
     ok = np.all(np.isfinite(P), axis=1)

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import RenderError
+from ..io.image import write_png
 
 #: BGR colours of objects 0, 1, 2, … (cycled): matplotlib's tab10
 PALETTE_BGR = [(180, 119, 31), (14, 127, 255), (44, 160, 44), (40, 39, 214), (189, 103, 148),
@@ -55,17 +56,6 @@ def read_frame(path):
     naming it (:func:`pipelines.io.image.read_image`)."""
     from ..io.image import read_image
     return read_image(path, "bgr")
-
-
-def write_png(path, image):
-    """Encode ``image`` as PNG and write it atomically to ``path``; returns the path."""
-    import cv2
-
-    from ..io import atomic_write
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:
-        raise RenderError(f"{path}: cv2.imencode could not write the PNG")
-    return atomic_write(path, buf.tobytes())
 
 
 class VideoSink:

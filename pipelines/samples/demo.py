@@ -413,12 +413,13 @@ def _error_figure(results, path):
 def _stage_chain(run, work, gt):
     """First-order shares of the drill pose error per link (issue-3 chain analysis)."""
     from ..calibration.chain import ChainLink, analyze_chain
+    from ..geometry import pose_covariance
     from ..io import read_camera_yaml, read_transform_yaml, read_tum
     with run.stage("which link limits the drill pose (analyze chain)") as st:
         noise = gt.get("tracker_noise", {})
         s_t = float(noise.get("translation_sigma_m_per_axis", 3e-5))
         s_r = float(noise.get("rotation_sigma_rad_per_axis", np.radians(0.015)))
-        tool_cov = np.diag([s_t ** 2] * 3 + [s_r ** 2] * 3)
+        tool_cov = pose_covariance(s_t, s_r)
         mic = read_tum(work / "tracker" / "drilling" / "Microscope.tum")
         drill = read_tum(work / "tracker" / "drilling" / "Drill.tum")
         X = read_transform_yaml(work / "calib" / "X_microscope_marker_left.yaml")

@@ -67,9 +67,8 @@ def write_drill_chain(ses, work, gt, path) -> Path:
     mic = read_tum(work / "tracker" / "drilling" / "Microscope.tum")
     drill = read_tum(work / "tracker" / "drilling" / "Drill.tum")
     cad = read_transform_yaml(ses / "cad" / "drill_marker_to_mesh.yaml")
-    seen = mic.T[np.isfinite(mic.T).all(axis=(1, 2))]
-    n = len(seen)
-    T_mic = geometry.mean_pose(seen)[0]
+    n = len(mic.T)                                     # read_tum keeps the visible samples only
+    T_mic = geometry.mean_pose(mic.T)[0]
     doc = {"units": "m", "description": "T_left_drill: camera → drill mesh (issue-3 chain, for ambfpp refine)",
            "links": [
                {"name": "hand_eye_X", "file": os.path.relpath(work / "calib" / "X_microscope_marker_left.yaml",
@@ -86,25 +85,25 @@ def write_drill_chain(ses, work, gt, path) -> Path:
 
 
 def median_stats(acc):
-    """Median translation (mm), rotation (°), rotation without the symmetry axis (°) and IoU over
-    the frames and cameras of :func:`accuracy_vs_truth` results."""
+    """Median translation (mm), rotation (°), rotation without the symmetry axis (°), point
+    displacement (mm; NaN without a point) and IoU over the frames and cameras of
+    :func:`accuracy_vs_truth` results (NaN entries left out)."""
     def med(key):
         v = np.concatenate([a[key] for a in acc.values()])
         v = v[np.isfinite(v)]
         return float(np.median(v)) if v.size else float("nan")
-    return {k: med(k) for k in ("translation_mm", "rotation_deg", "rotation_perp_deg", "iou")}
+    return {k: med(k) for k in ("translation_mm", "rotation_deg", "rotation_perp_deg", "point_mm", "iou")}
 
 
 def stage_refine(run, ses, work, gt, session_yaml):
     """Demo stage: refine the drill (``ambfpp refine``) without and with added chain noise and
     compare both with the truth (rows: quantity, ours, error vs truth, predicted 1σ, reference).
-    Returns {"clean": (before, after), "noisy": (before, after)} median figures."""
+    The rows go into the demo report."""
     from ..refine.refine_files import accuracy_vs_truth, add_chain_noise
     ses, work = Path(ses), Path(work)
     truth = {c: ses / "ground_truth" / f"drilling_{c}_drill.tum" for c in ("left", "right")}
     cams = {c: ses / "ground_truth" / f"{c}.yaml" for c in ("left", "right")}
     out = work / "refine"
-    figures = {}
     with run.stage("pose refinement against the frames (refine)") as st:
         chain = write_drill_chain(ses, work, gt, out / "chain_drill.yaml")
         text = run.cli(st, "refine", session_yaml, "--out", out / "chain_prior", "--objects", "drill", "--chain", chain,
@@ -120,7 +119,6 @@ def stage_refine(run, ses, work, gt, session_yaml):
                                      (f"chain + {NOISE_MM} mm / {NOISE_DEG}° noise", noisy, out / "noisy" / "session.yaml")):
             b = median_stats(accuracy_vs_truth(before, "drill", truth, cams))
             a = median_stats(accuracy_vs_truth(after, "drill", truth, cams))
-            figures[label] = (b, a)
             st.rows.append((f"{label}: drill translation (median, both cameras)", "refined",
                             f"{b['translation_mm']:.3f} → {a['translation_mm']:.3f} mm "
                             f"({100 * a['translation_mm'] / b['translation_mm']:.0f} %)", "", "≤ 50 % (issue 17, noisy)"))
@@ -138,4 +136,3 @@ def stage_refine(run, ses, work, gt, session_yaml):
                         "each frame with its neighbours' quadratic fit (±4 frames) reduces that component of the chain "
                         "noise. Refinement uses the label renderer's masks and depth (one projection code) and both "
                         "stereo views at once.")
-    return figures
