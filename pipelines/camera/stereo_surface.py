@@ -776,7 +776,10 @@ def reconstruct_surface(rect: Rectification, lefts, rights, options: StereoSurfa
                           f"(disparities searched {lo}…{lo + num} px); check that the images are the calibrated "
                           "pair (left, right in that order), overlap and show texture, and the depth range")
     # confidence factors (module docstring)
-    lr = _nearest(np.mean([np.nan_to_num(r.lr_diff, nan=0.0) for r in results], axis=0), grid)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)         # pixels no frame checked: NaN, then 0
+        lr_mean = np.nanmean(np.stack([r.lr_diff for r in results]), axis=0)
+    lr = np.nan_to_num(_nearest(lr_mean, grid), nan=0.0)          # over the frames that checked the pixel
     c_lr = np.clip(1.0 - lr / options.lr_max_diff_px, 0.0, 1.0) if options.lr_max_diff_px else np.ones(len(pts))
     nv = np.maximum(_nearest(n_valid, grid), 1)
     if options.refine:
